@@ -1,0 +1,5 @@
+import sys
+
+from tofjax.cli import main
+
+sys.exit(main())
