@@ -1,0 +1,135 @@
+"""Remove background points seen through a sparse foreground (min filter), density and scores.
+
+A projected point-cloud map is sparse: between the projected points of a near surface there
+are empty pixels, and points of surfaces *behind* it fall into those gaps although a camera
+would never see them. The paper removes them with a minimum filter (its eq. 1-2). The paper's
+text is not available here; this module implements the following reading of it:
+
+    (1)  d_min(p) = min { d(q) : q in W_w(p), d(q) > 0 }       (w x w window around p,
+                                                              valid pixels only, p included)
+    (2)  keep p  iff  d(p) - d_min(p) <= tau(d_min(p)),   tau(d) = max(tau0, alpha * d)
+
+A pixel is kept when no pixel in its neighbourhood is clearly nearer. The tolerance grows with
+depth because both the sensor's range noise and the depth step between neighbouring pixels of
+a slanted surface grow with depth (for a floor seen at grazing angle, a pixel's z changes by
+about z^2 / (f h) per row); a fixed tolerance would eat far floors and walls.
+
+Choices and why:
+* window 5 (5x5) by default: the map must have no holes wider than about half the window in a
+  foreground surface, or background points in the middle of a hole survive; 3x3 suits maps
+  denser than ~1 point per 2 pixels, 5x5 the LiDAR maps simulated here. The cost is edge
+  erosion: background pixels within w // 2 pixels of a foreground edge are removed too.
+* tau0 = 0.10 m: a few times the LiDAR's ~2 cm range noise plus map registration error.
+* alpha = 0.05: 5 % of depth, enough for moderately slanted surfaces at 5x5 and 160x120.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["min_filter_occlusion", "density", "compare_depth", "TABLE3_COLUMNS"]
+
+
+def _check_depth(depth, name: str) -> np.ndarray:
+    d = np.asarray(depth, dtype=np.float32)
+    if d.ndim != 2 or d.size == 0:
+        raise ValueError(f"{name}: expected a non-empty (H, W) depth map, got shape {d.shape}")
+    return d
+
+
+def _valid(d: np.ndarray) -> np.ndarray:
+    return np.isfinite(d) & (d > 0)
+
+
+def min_filter_occlusion(
+    depth,
+    *,
+    window: int = 5,
+    tau0: float = 0.10,
+    alpha: float = 0.05,
+    return_removed: bool = False,
+):
+    """Apply eq. (1)-(2) (see the module docstring) to a projected depth map.
+
+    Args:
+      depth: (H, W) z-depth, metres, 0 = empty.
+      window: odd window size w >= 1 (3 -> 3x3, 5 -> 5x5; 1 disables the filter).
+      tau0: absolute tolerance, metres (>= 0).
+      alpha: relative tolerance, fraction of d_min (>= 0).
+      return_removed: also return the (H, W) bool mask of removed pixels.
+
+    Returns:
+      (H, W) float32 depth with occluded pixels set to 0 [, removed mask].
+    """
+    d = _check_depth(depth, "depth")
+    if int(window) != window or window < 1 or window % 2 == 0:
+        raise ValueError(f"window: must be an odd integer >= 1, got {window}")
+    if not (np.isfinite(tau0) and tau0 >= 0 and np.isfinite(alpha) and alpha >= 0):
+        raise ValueError(f"tau0/alpha: must be finite and >= 0, got tau0={tau0}, alpha={alpha}")
+    valid = _valid(d)
+    # Empty pixels must not win the minimum: give them +inf (the border too).
+    filled = np.where(valid, d, np.inf).astype(np.float32)
+    d_min = ndimage.minimum_filter(filled, size=int(window), mode="constant", cval=np.inf)
+    tau = np.maximum(np.float32(tau0), np.float32(alpha) * d_min)
+    removed = valid & (d - d_min > tau)
+    out = np.where(valid & ~removed, d, 0.0).astype(np.float32)
+    return (out, removed) if return_removed else out
+
+
+def density(depth, region=None) -> float:
+    """Share of pixels with a valid depth (> 0, finite), in [0, 1].
+
+    Args:
+      depth: (H, W) metres.
+      region: optional (H, W) bool; density is then counted over the region's pixels only
+        (e.g. the pixels where the scene has a surface within range).
+    """
+    d = _check_depth(depth, "depth")
+    valid = _valid(d)
+    if region is None:
+        return float(valid.mean())
+    region = np.asarray(region, dtype=bool)
+    if region.shape != d.shape:
+        raise ValueError(f"region: shape {region.shape} does not match depth {d.shape}")
+    n = int(region.sum())
+    return float((valid & region).sum() / n) if n else 0.0
+
+
+TABLE3_COLUMNS = ("rmse", "rel", "max_depth_test", "max_depth_ref", "density_test", "density_ref")
+
+
+def compare_depth(test, ref, *, max_depth: float | None = None) -> dict:
+    """Score depth map `test` against `ref` on pixels valid in both (the paper's Table 3).
+
+    Args:
+      test, ref: (H, W) metres, 0 = invalid.
+      max_depth: optionally ignore ref pixels beyond this range (metres).
+
+    Returns:
+      dict with rmse (m), rel (mean |test - ref| / ref), mae (m), max_depth_test,
+      max_depth_ref (m, largest valid depth of each map), density_test, density_ref
+      (share of all pixels) and n_common (pixels scored). rmse/rel/mae are NaN when the two
+      maps share no valid pixel.
+    """
+    t = _check_depth(test, "test")
+    r = _check_depth(ref, "ref")
+    if t.shape != r.shape:
+        raise ValueError(f"test/ref: shapes differ, {t.shape} vs {r.shape}")
+    vt, vr = _valid(t), _valid(r)
+    if max_depth is not None:
+        vr = vr & (r <= max_depth)
+    both = vt & vr
+    n = int(both.sum())
+    diff = (t[both] - r[both]).astype(np.float64)
+    nan = float("nan")
+    return {
+        "rmse": float(np.sqrt(np.mean(diff**2))) if n else nan,
+        "rel": float(np.mean(np.abs(diff) / r[both])) if n else nan,
+        "mae": float(np.mean(np.abs(diff))) if n else nan,
+        "max_depth_test": float(t[vt].max()) if vt.any() else 0.0,
+        "max_depth_ref": float(r[vr].max()) if vr.any() else 0.0,
+        "density_test": float(vt.mean()),
+        "density_ref": float(vr.mean()),
+        "n_common": n,
+    }
