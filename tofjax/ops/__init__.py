@@ -1,0 +1,1 @@
+"""Parameter-free, jittable kernels of ToFormer. Every function is pure; shapes are in docstrings."""

@@ -1,0 +1,107 @@
+"""The 3D branch: per-point features from pixels and 2D features, three EdgeConv layers
+(DGCNN, k nearest neighbours in feature space), JPP pooling of the point descriptors onto the
+half-resolution grid, two DCNv4 layers, and a projection to the 32-channel X_3d.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from tofjax.models.layers import CoordAtt, batch_norm, conv
+from tofjax.ops import graph, knn as knn_ops, sampling, scatter
+
+DCN_GROUPS = 4
+
+
+def point_features(points: jax.Array, mode: str) -> jax.Array:
+    """(B, N, 8) reference-format points -> (B, N, 8) features fed to the first EdgeConv.
+
+    "reference": as given, `[v-240, u-320, x, y, z, r, g, b]` (what converted weights expect).
+    "scaled": the pixel offsets divided by 240 and 320 so that they no longer dominate the kNN
+    distances (hundreds of pixels against metres); for models trained from scratch.
+    """
+    if mode == "reference":
+        return points
+    if mode == "scaled":
+        scale = jnp.array([1 / 240.0, 1 / 320.0, 1, 1, 1, 1, 1, 1], points.dtype)
+        return points * scale
+    raise ValueError(f"model.point_features: unknown mode {mode!r} (use 'reference' or 'scaled')")
+
+
+class EdgeConv(nn.Module):
+    """DGCNN EdgeConv: edge features [f_j - f_i, f_i], 1x1 conv, BN, LeakyReLU(0.2), max over k.
+
+    Batch statistics (training) are taken over real points only, so padding changes nothing.
+    """
+    features: int
+
+    @nn.compact
+    def __call__(self, f, idx, mask, train: bool = False):
+        edges = graph.edge_features(f, idx)                       # (B, N, k, 2C)
+        y = conv(self.features, 1, "0", use_bias=False)(edges)
+        y = batch_norm(train, "1")(y, mask=mask[:, :, None, None])
+        return jnp.max(nn.leaky_relu(y, 0.2), axis=2)             # (B, N, C_out)
+
+
+class DCNv4(nn.Module):
+    """DCNv4 (3x3, `groups` groups, no softmax): value_proj, offset_mask, sampling, output_proj.
+
+    offset_mask has ceil(groups * 27 / 8) * 8 outputs (112 for 4 groups; the last 4 unused)
+    and starts at zero, so the layer starts as a plain (modulation-free) 3x3 gather.
+    """
+    groups: int = DCN_GROUPS
+
+    @nn.compact
+    def __call__(self, x):
+        c = x.shape[-1]
+        n_om = -(-self.groups * 27 // 8) * 8
+        value = nn.Dense(c, name="value_proj")(x)
+        om = nn.Dense(n_om, kernel_init=nn.initializers.zeros, name="offset_mask")(x)
+        return nn.Dense(c, name="output_proj")(sampling.dcnv4_sample(value, om, self.groups))
+
+
+class Branch3D(nn.Module):
+    """(enc_0 (B, H, W, 64), points (B, N, 8), mask (B, N)) -> X_3d (B, H/2, W/2, 32), extras.
+
+    extras holds the neighbour indices knn_idx_1..3 (B, N, k). `knn_override`, a tuple of three
+    such arrays, replaces tofjax's own kNN (parity runs feed the reference's choice).
+    cfg.use_jpp False: the summed descriptors go straight to the output projection, without the
+    channel softmax and the two DCNv4 layers (the paper's plain sparse-to-dense projection).
+    """
+    cfg: object
+
+    @nn.compact
+    def __call__(self, enc_0, points, point_mask, train: bool = False, knn_override=None):
+        cfg = self.cfg
+        b, h, w, _ = enc_0.shape
+        mask = jnp.ones(points.shape[:2], bool) if point_mask is None else point_mask.astype(bool)
+        f2d = conv(24, 3, "preConv.0")(enc_0)
+        f2d = CoordAtt(name="preConv.1")(f2d, train)
+        pixels = scatter.point_pixels(points)
+        f = jnp.concatenate([point_features(points, cfg.point_features),
+                             scatter.gather_at_pixels(f2d, pixels)], axis=-1)   # (B, N, 32)
+
+        extras, layer_outputs = {}, []
+        for i, width in enumerate((64, 64, 128)):
+            if knn_override is not None:
+                idx = jnp.asarray(knn_override[i], jnp.int32)
+            elif cfg.knn_block_size:
+                idx = knn_ops.knn_blocked(f, cfg.knn_k, mask, cfg.knn_block_size)
+            else:
+                idx = knn_ops.knn(f, cfg.knn_k, mask)
+            extras[f"knn_idx_{i + 1}"] = idx
+            f = EdgeConv(width, name=f"conv{i + 1}")(f, idx, mask, train)
+            layer_outputs.append(f)
+
+        desc = nn.Dense(256, use_bias=False, name="linear4.0")(jnp.concatenate(layer_outputs, -1))
+        desc = nn.Dense(64, use_bias=False, name="linear4.1")(desc)               # (B, N, 64)
+        grid = scatter.jpp_pool(desc, pixels, mask, (h // 2, w // 2))             # (B, H/2, W/2, 64)
+        if cfg.use_jpp:
+            grid = jax.nn.softmax(grid, axis=-1)
+            for name in ("dcn5", "dcn6"):
+                grid = DCNv4(name=f"{name}.0")(grid)
+                grid = nn.leaky_relu(batch_norm(train, f"{name}.1")(grid), 0.2)
+        grid = conv(64, 1, "conv7.0", use_bias=False)(grid)
+        return conv(32, 1, "conv7.1", use_bias=False)(grid), extras

@@ -1,0 +1,58 @@
+"""ToFormer decoder: four up-sampling blocks (ConvTranspose + CBAM BasicBlock) with skip
+connections, and the heads: initial depth, SPN guidance (27 ch), confidence, and the 1/2, 1/4
+auxiliary depths of the multi-scale loss.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from tofjax.models.layers import BasicBlock, Conv3x3Head, ConvBNReLU, ConvTransposeBNReLU, conv
+from tofjax.ops.image import resize_bilinear_align_corners
+
+# (name, ConvTranspose output channels, BasicBlock CBAM ratio, encoder skip it joins)
+UP_BLOCKS = (("dec6", 96, 16, "enc_3"), ("dec5", 64, 8, "enc_2"),
+             ("dec4", 64, 4, "enc_1"), ("dec3", 48, 4, "enc_0"))
+
+
+class UpBlock(nn.Module):
+    """ConvTranspose(k3, s2) BN ReLU ("0") then a BasicBlock ("1")."""
+    features: int
+    ratio: int
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        x = ConvTransposeBNReLU(self.features, name="0")(x, train)
+        return BasicBlock(self.features, ratio=self.ratio, name="1")(x, train)
+
+
+class Decoder(nn.Module):
+    """enc_0..enc_4 -> dict pred_init (B,H,W,1), guide (B,H,W,27), conf (B,H,W,1),
+    pred_2 (B,H/2,W/2,1), pred_4 (B,H/4,W/4,1). Depths in metres.
+
+    `with_spn_heads` False drops the guidance and confidence heads (no SPN to feed).
+    """
+    with_spn_heads: bool = True
+
+    @nn.compact
+    def __call__(self, enc, train: bool = False):
+        x = enc["enc_4"]
+        ups = {}
+        for name, features, ratio, skip in UP_BLOCKS:
+            x = UpBlock(features, ratio, name=name)(x, train)
+            ups[name] = x
+            target = enc[skip]
+            # Identity when H, W are divisible by 16; align-corners bilinear otherwise.
+            x = jnp.concatenate([resize_bilinear_align_corners(x, target.shape[1:3]), target], -1)
+        u = x                                                              # (B, H, W, 112)
+        pred_init = nn.relu(conv(1, 3, "dep_dec0.0")(ConvBNReLU(64, name="dep_dec1")(u, train)))
+        out = {"pred_init": pred_init,
+               "pred_2": Conv3x3Head(name="conv_disp1")(ups["dec4"]),
+               "pred_4": Conv3x3Head(name="conv_disp2")(ups["dec5"])}
+        if self.with_spn_heads:
+            out["guide"] = conv(27, 3, "gd_dec0.0")(ConvBNReLU(64, name="gd_dec1")(u, train))
+            out["conf"] = jax.nn.sigmoid(
+                conv(1, 3, "cf_dec0.0")(ConvBNReLU(32, name="cf_dec1")(u, train)))
+        return out

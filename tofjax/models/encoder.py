@@ -1,0 +1,156 @@
+"""ToFormer encoder: RGB-D stem, 3D branch hook, SDC (dilated depthwise) blocks and LGFI
+(channel-wise XCA) blocks in four stages; MXCA is stage 0's XCA over `[X_2d | X_3d]`.
+
+Feature maps (NHWC): enc_0 (64, 1/1), enc_1 (96, 1/2), enc_2 (96, 1/4), enc_3 (128, 1/8),
+enc_4 (160, 1/16).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from tofjax.models.branch3d import Branch3D
+from tofjax.models.layers import (LN_EPS, BasicBlock, ConvBNReLU, DepthwiseConv3x3, batch_norm,
+                                  conv, gelu)
+from tofjax.ops import image as image_ops
+from tofjax.ops import xca as xca_ops
+
+STAGE_DIMS = (96, 96, 128, 160)
+STAGE_DILATIONS = ((1, 2, 3), (1, 2, 3), (1, 2, 1, 2, 3), (1, 2, 3, 1, 2, 4, 6))
+NUM_HEADS = 8
+
+
+class DilatedConv(nn.Module):
+    """SDC block: depthwise dilated 3x3, BN, Linear(C->6C) GELU Linear(6C->C), layer scale, residual.
+
+    (The reference also owns an unused LayerNorm `norm` here; it is not created.)
+    """
+    dilation: int
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        c = x.shape[-1]
+        y = DepthwiseConv3x3(self.dilation, name="ddwconv.conv")(x)
+        y = batch_norm(train, "bn1")(y)
+        y = nn.Dense(6 * c, name="pwconv1")(y)
+        y = nn.Dense(c, name="pwconv2")(gelu(y))
+        gamma = self.param("gamma", nn.initializers.constant(1e-6), (c,))
+        return x + gamma * y
+
+
+class XCA(nn.Module):
+    """Cross-covariance attention on tokens (B, N, C) with a fused qkv projection (bias)."""
+    num_heads: int = NUM_HEADS
+
+    @nn.compact
+    def __call__(self, tokens):
+        c = tokens.shape[-1]
+        temperature = self.param("temperature", nn.initializers.ones, (self.num_heads, 1, 1))
+        q, k, v = xca_ops.split_heads(nn.Dense(3 * c, name="qkv")(tokens), self.num_heads)
+        out = xca_ops.cross_covariance_attention(q, k, v, temperature)
+        return nn.Dense(c, name="proj")(xca_ops.merge_heads(out))
+
+
+class PositionalEncodingFourier(nn.Module):
+    """Fourier features of the grid (64 channels) projected by a 1x1 conv to `dim`."""
+    dim: int
+    hidden: int = 32
+
+    @nn.compact
+    def __call__(self, height: int, width: int):
+        pos = xca_ops.fourier_position_encoding(height, width, self.hidden)
+        return conv(self.dim, 1, "token_projection")(pos[None])
+
+
+class LGFI(nn.Module):
+    """Local-global features interaction: XCA on LayerNormed tokens, then an MLP.
+
+    Reference quirk kept: the output is `input + gamma * MLP(LN(x + gamma_xca * XCA(LN(x))))`;
+    the XCA-updated x feeds the MLP but is not carried into the residual.
+    `attend_channels` restricts the attention to the first channels (MXCA ablation: with 64 the
+    XCA sees only X_2d and the 3D channels bypass it); None attends over all channels.
+    """
+    num_heads: int = NUM_HEADS
+    use_pos_emb: bool = False
+    attend_channels: int | None = None
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        b, h, w, c = x.shape
+        tokens = x
+        if self.use_pos_emb:
+            tokens = tokens + PositionalEncodingFourier(c, name="pos_embd")(h, w)
+        tokens = tokens.reshape(b, h * w, c)
+        normed = nn.LayerNorm(epsilon=LN_EPS, name="norm_xca")(tokens)
+        n_att = c if self.attend_channels is None else self.attend_channels
+        attended = XCA(self.num_heads, name="xca")(normed[..., :n_att])
+        attended = jnp.pad(attended, ((0, 0), (0, 0), (0, c - n_att)))
+        gamma_xca = self.param("gamma_xca", nn.initializers.ones, (c,))
+        tokens = tokens + gamma_xca * attended
+        y = nn.LayerNorm(epsilon=LN_EPS, name="norm")(tokens)
+        y = nn.Dense(c, name="pwconv2")(gelu(nn.Dense(6 * c, name="pwconv1")(y)))
+        gamma = self.param("gamma", nn.initializers.constant(1e-6), (c,))
+        return x + (gamma * y).reshape(b, h, w, c)
+
+
+class Stage(nn.Module):
+    """SDC blocks with the given dilations ("0".."n-1"), then one LGFI ("n")."""
+    dilations: Sequence[int]
+    use_pos_emb: bool = False
+    attend_channels: int | None = None
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        for i, d in enumerate(self.dilations):
+            x = DilatedConv(d, name=str(i))(x, train)
+        lgfi = LGFI(NUM_HEADS, self.use_pos_emb, self.attend_channels, name=str(len(self.dilations)))
+        return lgfi(x, train)
+
+
+class Encoder(nn.Module):
+    """The ToFormer encoder; `cfg` is the model ConfigDict (see `toformer.model_config`).
+
+    Returns a dict with enc_0..enc_4 and, when the 3D branch is on, branch3d and knn_idx_1..3.
+    """
+    cfg: object
+
+    @nn.compact
+    def __call__(self, rgb, sparse_depth, points, point_mask, train: bool = False,
+                 knn_override=None):
+        cfg = self.cfg
+        rgbd = jnp.concatenate([rgb, sparse_depth], axis=-1)
+        x_down = []
+        for _ in range(3):
+            rgbd = image_ops.max_pool2x2(rgbd)
+            x_down.append(rgbd)
+
+        f_rgb = ConvBNReLU(48, 3, bn=False, name="rgb_init")(rgb)
+        f_dep = ConvBNReLU(16, 3, bn=False, name="dep_init")(sparse_depth)
+        x = ConvBNReLU(64, 3, bn=False, name="rgbd_fusion1")(jnp.concatenate([f_rgb, f_dep], -1))
+        x = BasicBlock(64, ratio=16, name="rgbd_fusion2.0")(x, train)
+        enc_0 = BasicBlock(64, ratio=16, name="rgbd_fusion2.1")(x, train)
+        out = {"enc_0": enc_0}
+
+        s = BasicBlock(64, stride=2, ratio=16, name="downsample_layer0.0")(enc_0, train)
+        s = BasicBlock(64, ratio=16, name="downsample_layer0.1")(s, train)
+        if cfg.use_branch3d:
+            branch = Branch3D(cfg, name="branch3d_stage0")
+            x3d, extras = branch(enc_0, points, point_mask, train, knn_override)
+            out.update(extras, branch3d=x3d)
+            x = jnp.concatenate([s, x3d], axis=-1)
+            attend = None if cfg.use_mxca else s.shape[-1]
+        else:
+            x, attend = s, None
+        feat = Stage(STAGE_DILATIONS[0], use_pos_emb=True, attend_channels=attend,
+                     name="stages.0")(x, train)
+        out["enc_1"] = feat
+        for i in range(1, 4):
+            s = BasicBlock(STAGE_DIMS[i], stride=2, ratio=16, name=f"downsample_layer{i}.0")(
+                jnp.concatenate([s, feat, x_down[i - 1]], axis=-1), train)
+            feat = Stage(STAGE_DILATIONS[i], name=f"stages.{i}")(s, train)
+            out[f"enc_{i + 1}"] = feat
+        return out

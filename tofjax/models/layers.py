@@ -1,0 +1,170 @@
+"""Building blocks shared by encoder, 3D branch and decoder (NHWC, torch-mirroring names)."""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from tofjax.ops import image as image_ops
+
+BN_EPS = 1e-5
+LN_EPS = 1e-6
+
+
+def batch_norm(train: bool, name: str) -> nn.BatchNorm:
+    """BatchNorm2d equivalent: eps 1e-5, torch momentum 0.1 (flax's decay 0.9)."""
+    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=BN_EPS, name=name)
+
+
+def conv(features: int, kernel: int, name: str, stride: int = 1, padding: int | None = None,
+         dilation: int = 1, use_bias: bool = True) -> nn.Conv:
+    """torch Conv2d(k, stride, padding=k//2 by default) in NHWC."""
+    pad = kernel // 2 * dilation if padding is None else padding
+    return nn.Conv(features, (kernel, kernel), strides=(stride, stride),
+                   padding=((pad, pad), (pad, pad)), kernel_dilation=(dilation, dilation),
+                   use_bias=use_bias, name=name)
+
+
+def gelu(x: jax.Array) -> jax.Array:
+    """Exact (erf) GELU, torch's default."""
+    return nn.gelu(x, approximate=False)
+
+
+def h_swish(x: jax.Array) -> jax.Array:
+    return x * jax.nn.relu6(x + 3.0) / 6.0
+
+
+class ConvBNReLU(nn.Module):
+    """conv_bn_relu(cin, cout, k, bn): conv (bias only without BN) [BN] ReLU. Keys "0", "1"."""
+    features: int
+    kernel: int = 3
+    bn: bool = True
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        x = conv(self.features, self.kernel, "0", use_bias=not self.bn)(x)
+        if self.bn:
+            x = batch_norm(train, "1")(x)
+        return nn.relu(x)
+
+
+class _SharedMLP(nn.Module):
+    """1x1 conv (C -> C/ratio), ReLU, 1x1 conv back; keys "0" and "2" as in torch's Sequential."""
+    ratio: int
+
+    @nn.compact
+    def __call__(self, x):
+        c = x.shape[-1]
+        x = nn.relu(conv(c // self.ratio, 1, "0", use_bias=False)(x))
+        return conv(c, 1, "2", use_bias=False)(x)
+
+
+class ChannelAttention(nn.Module):
+    """CBAM channel attention: sigmoid(fc(avg) + fc(max)) with one shared `fc`."""
+    ratio: int
+
+    @nn.compact
+    def __call__(self, x):
+        fc = _SharedMLP(self.ratio, name="fc")
+        avg, mx = image_ops.channel_pools(x)
+        return jax.nn.sigmoid(fc(avg) + fc(mx))
+
+
+class SpatialAttention(nn.Module):
+    """CBAM spatial attention: sigmoid(conv7x7([mean_c, max_c]))."""
+
+    @nn.compact
+    def __call__(self, x):
+        return jax.nn.sigmoid(conv(1, 7, "conv1", use_bias=False)(image_ops.spatial_pools(x)))
+
+
+class BasicBlock(nn.Module):
+    """CBAM BasicBlock: conv BN ReLU conv BN, channel then spatial attention, residual, ReLU.
+
+    The residual is projected (1x1 conv + BN) when the stride or channel count changes.
+    """
+    features: int
+    stride: int = 1
+    ratio: int = 16
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        out = conv(self.features, 3, "conv1", stride=self.stride, use_bias=False)(x)
+        out = nn.relu(batch_norm(train, "bn1")(out))
+        out = conv(self.features, 3, "conv2", use_bias=False)(out)
+        out = batch_norm(train, "bn2")(out)
+        out = ChannelAttention(self.ratio, name="ca")(out) * out
+        out = SpatialAttention(name="sa")(out) * out
+        if self.stride != 1 or x.shape[-1] != self.features:
+            x = Downsample(self.features, self.stride, name="downsample")(x, train)
+        return nn.relu(out + x)
+
+
+class Downsample(nn.Module):
+    """Residual projection of BasicBlock: 1x1 conv (stride) + BN. Keys "0", "1"."""
+    features: int
+    stride: int
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        x = conv(self.features, 1, "0", stride=self.stride, use_bias=False)(x)
+        return batch_norm(train, "1")(x)
+
+
+class CoordAtt(nn.Module):
+    """Coordinate attention (reduction 32): x * a_w * a_h from pooled rows and columns."""
+    reduction: int = 32
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        _, h, _, c = x.shape
+        mid = max(8, c // self.reduction)
+        y = image_ops.coordinate_pools(x)                       # (B, H + W, 1, C)
+        y = h_swish(batch_norm(train, "bn1")(conv(mid, 1, "conv1")(y)))
+        y_h, y_w = y[:, :h], y[:, h:]                          # (B, H, 1, mid), (B, W, 1, mid)
+        a_h = jax.nn.sigmoid(conv(c, 1, "conv_h")(y_h))        # (B, H, 1, C)
+        a_w = jax.nn.sigmoid(conv(c, 1, "conv_w")(y_w))        # (B, W, 1, C)
+        return x * a_w.transpose(0, 2, 1, 3) * a_h
+
+
+class DepthwiseConv3x3(nn.Module):
+    """Depthwise 3x3 conv (no bias) holding a (3, 3, C) kernel; see `ops.image.depthwise_conv3x3`."""
+    dilation: int = 1
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(in_axis=(0, 1), out_axis=()),
+                            (3, 3, x.shape[-1]))
+        return image_ops.depthwise_conv3x3(x, kernel, self.dilation)
+
+
+class ConvTransposeBNReLU(nn.Module):
+    """ConvTranspose2d(k3, s2, p1, output_padding 1, no bias) BN ReLU: doubles H and W.
+
+    Keys "0" (param `kernel` (3, 3, Cin, Cout)) and "1" (BN).
+    """
+    features: int
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        up = ConvTranspose3x3s2(self.features, name="0")(x)
+        return nn.relu(batch_norm(train, "1")(up))
+
+
+class ConvTranspose3x3s2(nn.Module):
+    """Holds the (3, 3, Cin, Cout) kernel of `ops.image.conv_transpose_3x3_s2` (no bias)."""
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, x.shape[-1], self.features))
+        return image_ops.conv_transpose_3x3_s2(x, kernel)
+
+
+class Conv3x3Head(nn.Module):
+    """Reflection pad 1 then a 3x3 conv to one channel with bias (key "conv")."""
+
+    @nn.compact
+    def __call__(self, x):
+        return conv(1, 3, "conv", padding=0)(image_ops.reflection_pad1(x))

@@ -1,0 +1,88 @@
+"""ToFormer: RGB + sparse ToF(/visual) depth + back-projected points -> dense depth (metres).
+
+    encoder (2D stem, 3D branch, SDC + LGFI stages, MXCA)  ->  decoder  ->  DySPN refinement
+
+Input sizes: H and W must be divisible by 16 (four stride-2 stages whose skip connections are
+concatenated with 2x2-max-pooled inputs); other sizes raise a ValueError: pad or crop first.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax.numpy as jnp
+import ml_collections
+
+from tofjax.models.decoder import Decoder
+from tofjax.models.encoder import Encoder
+from tofjax.models.spn import DySPN
+
+
+def model_config() -> ml_collections.ConfigDict:
+    """The paper's model; every switch of the ablation study is a field here."""
+    cfg = ml_collections.ConfigDict()
+    cfg.knn_k = 20               # neighbours per EdgeConv (the point itself included)
+    cfg.knn_block_size = 0       # 0: dense (N, N) distances; >0: that many queries at a time
+    cfg.max_depth = 40.0         # metres; input sparse depth is clamped to [0, max_depth]
+    cfg.point_features = "reference"  # "reference" [v-240, u-320, x, y, z, r, g, b] | "scaled"
+    cfg.use_branch3d = True      # the 3D point branch (X_3d concatenated into stage 0)
+    cfg.use_jpp = True           # JPP: channel softmax + two DCNv4 layers on the pooled grid
+    cfg.use_mxca = True          # stage-0 XCA over [X_2d | X_3d]; False: over X_2d only
+    cfg.use_spn = True           # DySPN refinement; False: pred = pred_init
+    cfg.spn_iterations = 3
+    return cfg
+
+
+# Rows A-F of the ablation, each a set of overrides of `model_config()`. The paper's table is
+# read as cumulative additions to a 2D baseline:
+#   A 2D only; B + SPN; C + 3D branch with plain projection (no JPP, no MXCA);
+#   D + JPP; E + MXCA without SPN; F the full model.
+ABLATION_ROWS = {
+    "A": dict(use_branch3d=False, use_jpp=False, use_mxca=False, use_spn=False),
+    "B": dict(use_branch3d=False, use_jpp=False, use_mxca=False, use_spn=True),
+    "C": dict(use_branch3d=True, use_jpp=False, use_mxca=False, use_spn=True),
+    "D": dict(use_branch3d=True, use_jpp=True, use_mxca=False, use_spn=True),
+    "E": dict(use_branch3d=True, use_jpp=True, use_mxca=True, use_spn=False),
+    "F": dict(use_branch3d=True, use_jpp=True, use_mxca=True, use_spn=True),
+}
+
+INTERMEDIATES = ("enc_0", "enc_1", "enc_2", "enc_3", "enc_4", "branch3d", "pred_init",
+                 "pred_2", "pred_4", "guide", "conf", "knn_idx_1", "knn_idx_2", "knn_idx_3")
+
+
+def check_input_size(height: int, width: int) -> None:
+    if height % 16 or width % 16 or height == 0 or width == 0:
+        raise ValueError(f"ToFormer: image size {height}x{width} is not divisible by 16; "
+                         "pad or crop the batch (e.g. 480x640, 240x320, 228x304 -> 224x304)")
+
+
+class ToFormer(nn.Module):
+    """The full network; `cfg` from `model_config()` (optionally with ABLATION_ROWS overrides).
+
+    __call__(batch, train, return_intermediates, knn_override) with batch keys rgb (B,H,W,3),
+    sparse_depth (B,H,W,1), points (B,N,8), point_mask (B,N) (see `tofjax/__init__.py`)
+    returns pred, pred_init (B,H,W,1), pred_2 (B,H/2,W/2,1), pred_4 (B,H/4,W/4,1), and with
+    return_intermediates a dict "intermediates" of the INTERMEDIATES present.
+    """
+    cfg: ml_collections.ConfigDict
+
+    @nn.compact
+    def __call__(self, batch, train: bool = False, return_intermediates: bool = False,
+                 knn_override=None):
+        cfg = self.cfg
+        rgb = batch["rgb"]
+        check_input_size(rgb.shape[1], rgb.shape[2])
+        sparse = jnp.clip(batch["sparse_depth"], 0.0, cfg.max_depth)
+        enc = Encoder(cfg, name="encoder")(rgb, sparse, batch.get("points"),
+                                           batch.get("point_mask"), train, knn_override)
+        dec = Decoder(with_spn_heads=cfg.use_spn, name="decoder")(enc, train)
+        if cfg.use_spn:
+            pred = DySPN(cfg.spn_iterations, name="dyspn")(
+                dec["pred_init"], dec["guide"], dec["conf"], sparse)
+        else:
+            pred = dec["pred_init"]  # already >= 0 (ReLU head)
+        out = {"pred": pred, "pred_init": dec["pred_init"], "pred_2": dec["pred_2"],
+               "pred_4": dec["pred_4"]}
+        if return_intermediates:
+            merged = {**enc, **dec}
+            out["intermediates"] = {k: merged[k] for k in INTERMEDIATES if k in merged}
+        return out
