@@ -190,7 +190,7 @@ def _corridor(rng) -> _Boxes:
     bx.shell((0, 0, 0), (length, width, height), rng.choice(["concrete", "carpet"]),
              "white_paint", "ceiling_tile")
     yc = width / 2
-    bx.path, bx.clearance = np.array([[1.5, yc, 1.4], [length * 0.6, yc, 1.4]]), 0.5
+    bx.path, bx.clearance = np.array([[1.5, yc, 1.3], [length * 0.6, yc, 1.3]]), 0.5
     x = rng.uniform(1, 4)
     while x < length - 2:   # pilasters, doors and posters alternate along both walls
         side = rng.integers(2)
@@ -218,7 +218,7 @@ def _hall(rng) -> _Boxes:
     bx.shell((0, 0, 0), (lx, ly, h), "concrete", rng.choice(["white_paint", "brick"]), "ceiling_tile")
     sp = rng.uniform(6, 8)
     ya = sp * (int(ly / sp) // 2) + sp / 2   # an aisle between two pillar rows
-    bx.path, bx.clearance = np.array([[2, ya, 1.5], [lx * 0.55, ya, 1.5], [lx * 0.55, ya - sp * 0.4, 1.5]]), 0.8
+    bx.path, bx.clearance = np.array([[2, ya, 1.3], [lx * 0.55, ya, 1.3], [lx * 0.55, ya - sp * 0.4, 1.3]]), 0.8
     for px in np.arange(sp, lx - 1, sp):
         for py in np.arange(sp, ly - 1, sp):
             bx.add((px - 0.3, py - 0.3, 0), (px + 0.3, py + 0.3, h), "painted_pillar", check_path=True)
@@ -241,7 +241,7 @@ def _stairs(rng) -> _Boxes:
     top = n * rise
     bx.add((x0 + n * run, 0, 0), (lx, ly, top), "concrete")               # mezzanine floor
     bx.add((x0, y0 - 0.06, top), (x0 + n * run, y0, top + 1.0), "polished_metal")  # railing
-    z = 1.5
+    z = 1.3
     bx.path = np.array([[2, ly / 2, z], [x0 - 0.5, ly / 2, z], [x0 + n * run + 0.5, ly / 2, z + top],
                         [lx - 4, ly / 2, z + top]])
     bx.clearance = 0.6
@@ -280,7 +280,7 @@ def _courtyard(rng) -> _Boxes:
                 wy = rng.uniform(1, ly - 2)
                 xx = (-0.05, 0) if side == 2 else (lx, lx + 0.05)
                 bx.add((xx[0], wy, wz), (xx[1], wy + 1.2, wz + 1.5), "glass")
-    bx.path = np.array([[4, 4, 1.5], [lx - 5, 5, 1.5], [lx - 6, ly - 5, 1.5], [5, ly - 6, 1.5], [4, 4, 1.5]])
+    bx.path = np.array([[4, 4, 1.3], [lx - 5, 5, 1.3], [lx - 6, ly - 5, 1.3], [5, ly - 6, 1.3], [4, 4, 1.3]])
     bx.clearance = 1.0
     for _ in range(int(rng.integers(4, 10))):   # lamp posts and benches
         x, y = rng.uniform(1, lx - 1), rng.uniform(1, ly - 1)

@@ -91,7 +91,7 @@ def camera_trajectory(scene: Scene, num_frames: int, seed: int, step: float = 0.
     ph = rng.uniform(0, 2 * np.pi, 4)
     w = 2 * np.pi * s / rng.uniform(6.0, 12.0)
     yaw = yaw + np.deg2rad(12) * np.sin(w + ph[0])
-    pitch = 0.6 * climb + np.deg2rad(rng.uniform(-4, 2)) + np.deg2rad(3) * np.sin(0.7 * w + ph[1])
+    pitch = 0.6 * climb + np.deg2rad(rng.uniform(-16, -6)) + np.deg2rad(3) * np.sin(0.7 * w + ph[1])
     roll = np.deg2rad(1.5) * np.sin(1.3 * w + ph[2])
     pos[:, 2] += 0.05 * np.sin(2.1 * w + ph[3])
     return np.stack([look_pose(pos[i], yaw[i], pitch[i], roll[i]) for i in range(num_frames)])
