@@ -1,0 +1,15 @@
+"""Loads laser_tof.py from this folder, so that the other configs only list what they change.
+
+(Config files are loaded by path, not as a package, hence the explicit import by file name.)
+"""
+
+import importlib.util
+import os
+
+
+def base_config():
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "laser_tof.py")
+    spec = importlib.util.spec_from_file_location("_tofjax_laser_tof_config", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config()

@@ -1,0 +1,72 @@
+"""The paper's LASER-ToF recipe: 640x480, N = 2000 points, k = 20, AdamW, 80 epochs, batch 12.
+
+Use: `tofjax train --config experiments/configs/laser_tof.py --workdir runs/laser_tof`
+     `--config.batch_size=4` etc. override any field; an unknown field is an error.
+"""
+
+import ml_collections
+
+
+def get_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.name = "laser_tof"
+    c.seed = 0  # model init and per-step dropout keys derive from this; no global RNG state
+
+    # Data: a dataset directory in the layout written by `tofjax make-data` (see CONTRACTS.md).
+    c.data = d = ml_collections.ConfigDict()
+    d.root = "data/laser_tof"
+    d.height = 480  # pixels; H and W must be divisible by 16 (encoder downsamples 4 times)
+    d.width = 640
+    d.num_points = 2000  # N, points fed to the 3D branch (subsampled / zero-padded with a mask)
+    d.input_mode = "tof"  # "tof" (ToF only) or "tof_visual" (ToF + visual-SLAM points)
+    d.visual_keep_fraction = 1.0  # share of visual-only points kept (SLAM degradation)
+    d.train_split = "train"
+    d.val_split = "val"
+    d.test_split = "test"
+    d.worker_count = 0  # grain worker processes; 0 = in-process (deterministic, checkpointable)
+
+    # Model: overrides of tofjax.models.toformer.model_config() (same field names).
+    c.model = m = ml_collections.ConfigDict()
+    m.knn_k = 20  # neighbours per point in the EdgeConv layers
+    m.max_depth = 40.0  # metres; output clamp and loss clamp
+    m.use_spn = True
+    m.use_mxca = True
+    m.use_branch3d = True
+    m.use_jpp = True
+    m.spn_iterations = 3
+    m.point_features = "reference"
+    m.knn_block_size = 0  # 0 = dense kNN; >0 trades speed for memory at large N
+
+    # Optimiser: AdamW, linear warm-up over epoch 1, then x decay_factor at each decay epoch.
+    c.optim = o = ml_collections.ConfigDict()
+    o.learning_rate = 1.5e-4
+    o.b1 = 0.9
+    o.b2 = 0.999
+    o.eps = 1e-8
+    o.weight_decay = 0.01
+    o.warmup_epochs = 1.0
+    o.decay_epochs = (28, 36, 48, 60, 72)  # 1-based epoch numbers as in the paper: lr halves after these
+    o.decay_factor = 0.5
+
+    # Loss: L1 + L2 over valid GT with pred and gt clamped to max_depth, at three scales.
+    c.loss = lo = ml_collections.ConfigDict()
+    lo.max_depth = 40.0  # metres
+    lo.l1_weight = 1.0
+    lo.l2_weight = 1.0
+    # (first 0-based epoch, w_full, w_half, w_quarter): epochs 1-60, 61-75, 76+ of the paper.
+    lo.scale_weights = ((0, 0.8, 0.16, 0.04), (60, 0.9, 0.08, 0.02), (75, 1.0, 0.0, 0.0))
+
+    # Schedule and bookkeeping.
+    c.batch_size = 12  # global batch, split over all local devices
+    c.num_epochs = 80
+    c.steps_per_epoch = -1  # -1: number of training samples // batch_size
+    c.num_train_steps = -1  # -1: num_epochs * steps_per_epoch; >0 stops early (tests, demo)
+    c.log_every_steps = 50
+    c.eval_every_epochs = 1  # validation (and best-checkpoint ranking) after every this many epochs
+    c.eval_batch_size = 4
+    c.eval_max_batches = -1  # -1: the whole split
+    c.checkpoint_every_steps = -1  # -1: at the end of every epoch
+    c.keep_checkpoints = 3  # the last N are kept ...
+    c.keep_best = 1  # ... plus the best N by validation RMSE
+    c.on_nonfinite = "skip"  # "skip": report and skip the update; "stop": raise
+    return c

@@ -1,0 +1,24 @@
+"""NYU-Depth-v2 protocol of the paper: 304x228 crops, 500 depth samples drawn uniformly from GT.
+
+Everything else follows laser_tof.py except the depth range (10 m indoors). Note: the crop height
+228 is not a multiple of 16; the loader pads / the model must accept it (see the data docs).
+"""
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _base import base_config  # noqa: E402
+
+
+def get_config():
+    c = base_config()
+    c.name = "nyu"
+    c.data.root = "data/nyu"
+    c.data.height = 228
+    c.data.width = 304
+    c.data.num_points = 500  # the 500 uniform samples are also the only sparse input
+    c.data.input_mode = "tof"  # sparse/ holds the 500 uniform GT samples for NYU
+    c.model.max_depth = 10.0
+    c.loss.max_depth = 10.0
+    return c

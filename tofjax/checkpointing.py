@@ -1,0 +1,124 @@
+"""Orbax checkpoints of a training run: state, data-iterator position and config, in one step dir.
+
+Layout: WORKDIR/checkpoints/<step>/{state, dataset, config}. `state` is the TrainState pytree
+(params, batch_stats, opt_state, step), `dataset` the grain iterator state (JSON, via grain's
+orbax handler), `config` the run's ConfigDict as JSON. Orbax writes each step into a temporary
+directory and renames it when complete, so a save that fails half-way is never seen as "latest".
+Kept: the last `keep` checkpoints plus the best `keep_best` by validation RMSE.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import grain
+import jax
+import ml_collections
+import orbax.checkpoint as ocp
+from orbax.checkpoint import checkpoint_managers as cm
+
+ITEMS = ("state", "dataset", "config")
+# Config sections that fix the shapes or meaning of the saved arrays; a checkpoint written under
+# other values cannot be resumed or evaluated with this config.
+COMPAT_SECTIONS = ("model",)
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used; the message is one line naming the path."""
+
+
+def checkpoint_dir(workdir: str) -> str:
+    return os.path.join(os.path.abspath(workdir), "checkpoints")
+
+
+def make_manager(workdir: str, keep: int = 3, keep_best: int = 1, read_only: bool = False,
+                 asynchronous: bool = False) -> ocp.CheckpointManager:
+    """A CheckpointManager over WORKDIR/checkpoints keeping the last `keep` and best `keep_best`.
+
+    Checkpoints saved with metrics {"rmse": ...} compete for "best"; those without only for "last".
+    """
+    policy = cm.AnyPreservationPolicy([
+        cm.LatestN(n=max(int(keep), 1)),
+        # BestN sorts ascending and keeps the tail; reverse=True puts the lowest RMSE at the tail.
+        cm.BestN(get_metric_fn=lambda m: m["rmse"], reverse=True, n=int(keep_best),
+                 keep_checkpoints_without_metrics=False),
+    ])
+    options = ocp.CheckpointManagerOptions(
+        preservation_policy=policy, create=not read_only, read_only=read_only,
+        enable_async_checkpointing=asynchronous, cleanup_tmp_directories=not read_only)
+    handlers = {
+        "state": ocp.StandardCheckpointHandler(),
+        "dataset": grain.checkpoint.CheckpointHandler(),
+        "config": ocp.JsonCheckpointHandler(),
+    }
+    return ocp.CheckpointManager(checkpoint_dir(workdir), options=options, item_names=ITEMS,
+                                 item_handlers=handlers)
+
+
+def _config_json(config: ml_collections.ConfigDict) -> dict:
+    # Round-trip through JSON so tuples become lists exactly as they will be read back.
+    return json.loads(config.to_json_best_effort())
+
+
+def save(manager: ocp.CheckpointManager, step: int, state: Any, data_iterator: Any,
+         config: ml_collections.ConfigDict, metrics: dict | None = None) -> None:
+    """Save one step. data_iterator: a grain DatasetIterator (or None: an empty JSON item)."""
+    items = {"state": ocp.args.StandardSave(state), "config": ocp.args.JsonSave(_config_json(config))}
+    if data_iterator is not None:
+        items["dataset"] = grain.checkpoint.CheckpointSave(data_iterator)
+    manager.save(int(step), args=ocp.args.Composite(**items), metrics=metrics, force=True)
+
+
+def check_compatible(saved: dict, config: ml_collections.ConfigDict, where: str) -> None:
+    """Raise CheckpointError (one line) if the saved config differs in a shape-defining section."""
+    current = _config_json(config)
+    for section in COMPAT_SECTIONS:
+        a, b = saved.get(section, {}), current.get(section, {})
+        for key in sorted(set(a) | set(b)):
+            if a.get(key) != b.get(key):
+                raise CheckpointError(
+                    f"{where}: checkpoint was written with {section}.{key}={a.get(key)!r}, "
+                    f"this config has {section}.{key}={b.get(key)!r}")
+
+
+def read_config(manager: ocp.CheckpointManager, step: int) -> dict:
+    """The config JSON saved with `step`."""
+    where = os.path.join(str(manager.directory), str(step))
+    try:
+        restored = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+    except Exception as e:  # orbax raises a variety of types for missing or garbled files
+        raise CheckpointError(f"{where}: cannot read the saved config ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0] if str(e) else ''})") from None
+    return dict(restored["config"])
+
+
+def restore(manager: ocp.CheckpointManager, step: int | None, target_state: Any,
+            data_iterator: Any = None, config: ml_collections.ConfigDict | None = None) -> tuple[Any, int]:
+    """Restore `step` (None = latest) into the structure and shardings of `target_state`.
+
+    data_iterator, if given, is moved in place to the saved position. If `config` is given, the
+    saved config must agree with it on COMPAT_SECTIONS. Returns (state, step).
+    """
+    if step is None:
+        step = manager.latest_step()
+        if step is None:
+            raise CheckpointError(f"{manager.directory}: no checkpoint found")
+    if step not in manager.all_steps():
+        raise CheckpointError(f"{manager.directory}: no checkpoint for step {step} "
+                              f"(have {sorted(manager.all_steps())})")
+    where = os.path.join(str(manager.directory), str(step))
+    if config is not None:
+        check_compatible(read_config(manager, step), config, where)
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target_state)
+    items = {"state": ocp.args.StandardRestore(abstract)}
+    if data_iterator is not None:
+        items["dataset"] = grain.checkpoint.CheckpointRestore(data_iterator)
+    try:
+        restored = manager.restore(step, args=ocp.args.Composite(**items))
+    except Exception as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise CheckpointError(f"{where}: corrupt or incompatible checkpoint "
+                              f"({type(e).__name__}: {msg[:200]})") from None
+    return restored["state"], int(step)

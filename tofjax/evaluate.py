@@ -1,0 +1,117 @@
+"""Evaluation under the paper's protocols, for the network and the classical baselines alike.
+
+Protocols: "tof" (ToF depth only), "tof_visual" (ToF + all visual-SLAM points) and the SLAM
+degradation rows "slam50", "slam20", "slam0" (ToF + 50 / 20 / 0 % of the visual points).
+`Evaluator.run` makes one pass over a split and scores every method on the same batches with the
+same metric code; `evaluate_workdir` restores a checkpoint and writes the report.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+from typing import Callable, Sequence
+
+import jax
+import ml_collections
+import numpy as np
+from tqdm.auto import tqdm
+
+from tofjax import baselines, checkpointing, metrics, parallel
+
+# protocol -> (loader input_mode, visual_keep_fraction)
+PROTOCOLS = {
+    "tof": ("tof", 1.0),
+    "tof_visual": ("tof_visual", 1.0),
+    "slam50": ("tof_visual", 0.5),
+    "slam20": ("tof_visual", 0.2),
+    "slam0": ("tof_visual", 0.0),
+}
+
+
+def default_loader_fn() -> Callable:
+    from tofjax.data.pipeline import make_loader
+
+    return make_loader
+
+
+def make_eval_loader(config, split: str, protocol: str, loader_fn: Callable | None = None,
+                     batch_size: int | None = None):
+    """The deterministic (no augmentation, one epoch, no dropped remainder) loader of a split."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; known: {', '.join(PROTOCOLS)}")
+    input_mode, keep = PROTOCOLS[protocol]
+    loader_fn = loader_fn or default_loader_fn()
+    return loader_fn(config.data.root, split, batch_size=batch_size or config.eval_batch_size,
+                     num_points=config.data.num_points, seed=config.seed, train=False,
+                     input_mode=input_mode, visual_keep_fraction=keep, num_epochs=1,
+                     worker_count=config.data.worker_count, drop_remainder=False)
+
+
+class Evaluator:
+    """Scores the model (if given) and baselines on the same batches.
+
+    run() -> (results, panels): results[method] = MetricAccumulator.result(); panels = the first
+    `num_panels` samples as numpy {"rgb", "sparse_depth", "gt", "pred/<method>"} arrays.
+    """
+
+    def __init__(self, config: ml_collections.ConfigDict, model=None, mesh=None,
+                 loader_fn: Callable | None = None):
+        from tofjax.train import eval_step  # late: train imports this module's users
+
+        self.config = config
+        self.model = model
+        self.mesh = mesh or parallel.make_mesh()
+        self.loader_fn = loader_fn
+        self.max_depth = float(config.model.max_depth)
+        rep, bsh = parallel.replicated(self.mesh), parallel.batch_sharding(self.mesh)
+        if model is not None:
+            self._eval = jax.jit(functools.partial(eval_step, model=model, max_depth=self.max_depth),
+                                 in_shardings=(rep, bsh))
+        self._score = jax.jit(lambda pred, gt: (
+            metrics.per_sample_metrics(pred, gt, self.max_depth),
+            *metrics.rel_by_range(pred, gt, self.max_depth)))
+
+    def run(self, variables: dict | None = None, *, split: str, protocol: str,
+            methods: Sequence[str] = ("model",), max_batches: int = -1, num_panels: int = 0,
+            progress: bool = True, loader=None) -> tuple[dict, dict]:
+        for m in methods:
+            if m != "model" and m not in baselines.BASELINES:
+                raise ValueError(f"unknown method {m!r}; known: model, {', '.join(baselines.BASELINES)}")
+        if "model" in methods and (self.model is None or variables is None):
+            raise ValueError("method 'model' needs a model and its variables")
+        loader = loader if loader is not None else make_eval_loader(self.config, split, protocol, self.loader_fn)
+        accs = {m: metrics.MetricAccumulator(self.max_depth) for m in methods}
+        panels: dict[str, list] = {}
+        n_dev = self.mesh.devices.size
+        bar = tqdm(loader, desc=f"eval {split}/{protocol}", disable=not progress, leave=False)
+        for i, batch in enumerate(bar):
+            if 0 <= max_batches <= i:
+                break
+            # Padding samples get gt = 0, so they have no valid pixels and drop out of every sum.
+            padded, mask = parallel.pad_batch(batch, n_dev)
+            padded["gt"] = np.where(mask[:, None, None, None], padded["gt"], 0.0).astype(np.float32)
+            preds = {}
+            for m in methods:
+                if m == "model":
+                    out = self._eval(variables, parallel.shard_batch(padded, self.mesh))
+                    per, sums, counts = out["per_sample"], out["range_sums"], out["range_counts"]
+                    preds[m] = np.asarray(out["pred"])
+                else:
+                    preds[m] = baselines.run_baseline(m, padded["sparse_depth"])
+                    per, sums, counts = self._score(preds[m], padded["gt"])
+                accs[m].add(per, sums, counts)
+            _collect_panels(panels, batch, preds, num_panels)
+        results = {m: acc.result() for m, acc in accs.items()}
+        return results, {k: np.stack(v) for k, v in panels.items()}
+
+
+def _collect_panels(panels: dict, batch: dict, preds: dict, num_panels: int) -> None:
+    have = len(panels.get("gt", []))
+    take = min(num_panels - have, len(batch["gt"]))
+    for j in range(max(take, 0)):
+        for key in ("rgb", "sparse_depth", "gt"):
+            panels.setdefault(key, []).append(np.asarray(batch[key][j]))
+        for m, p in preds.items():
+            panels.setdefault(f"pred/{m}", []).append(np.asarray(p[j]))
