@@ -1,0 +1,1 @@
+"""Interoperability with the authors' PyTorch reference: weight conversion and parity checks."""

@@ -158,7 +158,8 @@ class ConvTranspose3x3s2(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, x.shape[-1], self.features))
+        kernel = self.param("transposed_kernel", nn.initializers.lecun_normal(),
+                            (3, 3, x.shape[-1], self.features))
         return image_ops.conv_transpose_3x3_s2(x, kernel)
 
 

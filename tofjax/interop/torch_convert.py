@@ -1,0 +1,150 @@
+"""Reference (torch) state dict -> tofjax Flax variables.
+
+Flax module names mirror the torch module paths, so a Flax leaf `(m1, m2, ..., leaf)` is the
+torch key `m1.m2.....<torch leaf>`; only the leaf names and array layouts differ:
+
+| flax leaf (collection) | torch leaf | layout |
+| --- | --- | --- |
+| kernel, 4-D (params) | weight (O, I, kh, kw) | -> (kh, kw, I, O) |
+| kernel, 3-D depthwise | weight (C, 1, 3, 3) | -> (3, 3, C) |
+| kernel, 2-D Dense | weight (O, I) | -> (I, O) |
+| transposed_kernel | weight (I, O, kh, kw) of ConvTranspose2d | -> (kh, kw, I, O) |
+| scale (BN, LN) | weight | as is |
+| mean, var (batch_stats) | running_mean, running_var | as is |
+| anything else (bias, gamma, temperature) | same name | as is |
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# Keys of the reference state dict that its forward pass never uses.
+_UNUSED_PATTERNS = (
+    re.compile(r"\.num_batches_tracked$"),
+    re.compile(r"^decoder\.dec2\."),                           # defined, never called
+    re.compile(r"^dyspn\.(w|b|alpha)$"),                       # fixed ones / zeros / unused
+    re.compile(r"^encoder\.branch3d_stage0\.coordatt\."),      # same tensors as preConv.1
+)
+_DILATED_CONV_NORM = re.compile(r"^(encoder\.stages\.\d+\.\d+)\.norm\.(weight|bias)$")
+
+
+def is_known_unused(key: str, state_dict: Mapping[str, np.ndarray]) -> bool:
+    """True for the reference keys the forward pass ignores (see ARCHITECTURE.md)."""
+    if any(p.search(key) for p in _UNUSED_PATTERNS):
+        return True
+    m = _DILATED_CONV_NORM.match(key)  # the LayerNorm a DilatedConv owns but never calls
+    return bool(m) and f"{m.group(1)}.ddwconv.conv.weight" in state_dict
+
+
+def load_state_dict(path: str) -> dict[str, np.ndarray]:
+    """Read a reference state dict: `.npz` keyed by torch names, or a torch `.pt`/`.pth`
+    (a checkpoint dict holding `net`, or a bare state dict; needs the `torch` extra)."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such state-dict file")
+    if path.endswith(".npz"):
+        try:
+            with np.load(path) as data:
+                return {k: np.asarray(data[k]) for k in data.files}
+        except Exception as exc:  # zipfile / pickle errors say little about the file
+            raise ValueError(f"{path}: not a readable .npz state dict ({exc})") from None
+    if path.endswith((".pt", ".pth")):
+        try:
+            import torch
+        except ImportError:
+            raise ImportError(f"{path}: reading torch checkpoints needs torch "
+                              "(pip install 'tofjax[torch]'), or export the state dict to .npz") from None
+        obj = torch.load(path, map_location="cpu", weights_only=False)
+        if isinstance(obj, dict) and "net" in obj:
+            obj = obj["net"]
+        if not isinstance(obj, dict):
+            raise ValueError(f"{path}: expected a state dict or a checkpoint dict with 'net'")
+        # DataParallel checkpoints prefix every key with "module.".
+        return {k.removeprefix("module."): v.detach().cpu().numpy() for k, v in obj.items()}
+    raise ValueError(f"{path}: unknown state-dict format (expected .npz, .pt or .pth)")
+
+
+def torch_key(collection: str, path: tuple[str, ...]) -> str:
+    """The torch state-dict key of one Flax leaf."""
+    *modules, leaf = path
+    if collection == "batch_stats":
+        leaf = {"mean": "running_mean", "var": "running_var"}[leaf]
+    else:
+        leaf = {"kernel": "weight", "transposed_kernel": "weight", "scale": "weight"}.get(leaf, leaf)
+    return ".".join([*modules, leaf])
+
+
+def _to_flax_layout(leaf: str, value: np.ndarray, target_ndim: int) -> np.ndarray:
+    if leaf == "transposed_kernel":
+        return value.transpose(2, 3, 0, 1)
+    if leaf == "kernel" and value.ndim == 4 and target_ndim == 4:
+        return value.transpose(2, 3, 1, 0)
+    if leaf == "kernel" and value.ndim == 4 and target_ndim == 3:  # depthwise (C, 1, 3, 3)
+        return value[:, 0].transpose(1, 2, 0)
+    if leaf == "kernel" and value.ndim == 2:
+        return value.T
+    return value
+
+
+def _leaf_paths(tree, prefix=()):
+    for k, v in tree.items():
+        if isinstance(v, Mapping):
+            yield from _leaf_paths(v, prefix + (k,))
+        else:
+            yield prefix + (k,), v
+
+
+def _set(tree: dict, path: tuple[str, ...], value) -> None:
+    for k in path[:-1]:
+        tree = tree.setdefault(k, {})
+    tree[path[-1]] = value
+
+
+def variable_shapes(cfg) -> dict:
+    """Shapes of the Flax variables of `ToFormer(cfg)` (no compute: jax.eval_shape)."""
+    from tofjax.models.toformer import ToFormer
+
+    n = max(cfg.knn_k, 32)
+    batch = {"rgb": jnp.zeros((1, 32, 32, 3)), "sparse_depth": jnp.zeros((1, 32, 32, 1)),
+             "points": jnp.zeros((1, n, 8)), "point_mask": jnp.ones((1, n), bool)}
+    return jax.eval_shape(lambda: ToFormer(cfg).init(jax.random.key(0), batch))
+
+
+def convert_state_dict(state_dict: Mapping[str, np.ndarray], cfg, source: str = "state dict"):
+    """Reference state dict -> {"params": ..., "batch_stats": ...} of numpy float32 arrays.
+
+    Raises ValueError naming every missing, unexpected or mis-shaped key (known unused keys,
+    e.g. `decoder.dec2.*`, are ignored).
+    """
+    shapes = variable_shapes(cfg)
+    variables: dict = {}
+    missing, misshaped, used = [], [], set()
+    for collection in ("params", "batch_stats"):
+        for path, target in _leaf_paths(shapes.get(collection, {})):
+            key = torch_key(collection, path)
+            if key not in state_dict:
+                missing.append(key)
+                continue
+            used.add(key)
+            value = _to_flax_layout(path[-1], np.asarray(state_dict[key], np.float32), len(target.shape))
+            if value.shape != tuple(target.shape):
+                misshaped.append(f"{key} {tuple(np.shape(state_dict[key]))} "
+                                 f"(expected torch layout of {tuple(target.shape)})")
+                continue
+            _set(variables, (collection,) + path, value)
+    unexpected = sorted(k for k in state_dict if k not in used and not is_known_unused(k, state_dict))
+    problems = [f"{name}: {', '.join(keys)}" for name, keys in
+                (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)) if keys]
+    if problems:
+        raise ValueError(f"{source} does not match the ToFormer config: " + "; ".join(problems))
+    return variables
+
+
+def load_reference_variables(path: str, cfg):
+    """`convert_state_dict(load_state_dict(path), cfg)` with the file named in errors."""
+    return convert_state_dict(load_state_dict(path), cfg, source=path)
