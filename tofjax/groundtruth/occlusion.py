@@ -14,13 +14,18 @@ depth because both the sensor's range noise and the depth step between neighbour
 a slanted surface grow with depth (for a floor seen at grazing angle, a pixel's z changes by
 about z^2 / (f h) per row); a fixed tolerance would eat far floors and walls.
 
-Choices and why:
-* window 5 (5x5) by default: the map must have no holes wider than about half the window in a
-  foreground surface, or background points in the middle of a hole survive; 3x3 suits maps
-  denser than ~1 point per 2 pixels, 5x5 the LiDAR maps simulated here. The cost is edge
-  erosion: background pixels within w // 2 pixels of a foreground edge are removed too.
+Choices and why (defaults; all configurable):
+* window 3 (3x3): the window must be wider than the holes of a foreground surface in the
+  projected map, or background points in the middle of a hole survive; the LiDAR maps
+  simulated here leave holes of 1-2 pixels at 160x120-320x240, which 3x3 closes (5x5 suits
+  sparser maps or larger images). Bigger windows cost density twice: edge erosion
+  (background pixels within w // 2 pixels of a foreground edge go too) and slanted surfaces
+  (the z step across the window grows with w).
 * tau0 = 0.10 m: a few times the LiDAR's ~2 cm range noise plus map registration error.
-* alpha = 0.05: 5 % of depth, enough for moderately slanted surfaces at 5x5 and 160x120.
+* alpha = 0.10: at 160x120 (f ~ 134 px) a floor 8 m ahead seen from 1.5 m height changes z
+  by ~0.3 m per row; alpha = 0.05 with a 5x5 window deleted such floors wholesale in the
+  static-vs-motion study (density 0.74 -> 0.45) while removing no extra leaks. At 640x480
+  the step per pixel is 4x smaller and alpha = 0.05 is enough.
 """
 
 from __future__ import annotations
@@ -45,9 +50,9 @@ def _valid(d: np.ndarray) -> np.ndarray:
 def min_filter_occlusion(
     depth,
     *,
-    window: int = 5,
+    window: int = 3,
     tau0: float = 0.10,
-    alpha: float = 0.05,
+    alpha: float = 0.10,
     return_removed: bool = False,
 ):
     """Apply eq. (1)-(2) (see the module docstring) to a projected depth map.

@@ -22,15 +22,15 @@ GT_DEFAULTS = dict(
     drift_translation_per_m=0.0,  # odometry error of the map (0 = perfect registration)
     drift_rotation_deg_per_m=0.0,
     voxel=0.0,                    # map voxel averaging, metres (0 = keep every point)
-    window=5,
+    window=3,
     tau0=0.10,
-    alpha=0.05,
+    alpha=0.10,
     max_depth=40.0,
 )
 
 
-def gt_from_map(points_world, poses, K, height: int, width: int, *, window: int = 5,
-                tau0: float = 0.10, alpha: float = 0.05, max_depth: float = 40.0) -> np.ndarray:
+def gt_from_map(points_world, poses, K, height: int, width: int, *, window: int = 3,
+                tau0: float = 0.10, alpha: float = 0.10, max_depth: float = 40.0) -> np.ndarray:
     """Project a world map into each pose and remove occluded points.
 
     Args:
