@@ -1,0 +1,143 @@
+"""Deterministic grain input pipelines yielding CONTRACTS batch dicts.
+
+Every random choice is derived from (seed, record index, epoch) with numpy Generators, never
+from grain's or numpy's global state, and batching happens after the (optional) worker
+processes, so the same seed gives the same batches bit for bit with 0, 1 or 2 workers.
+
+    global index i -> epoch = i // n, position = i % n
+                   -> record = permutation(seed, epoch)[position]   (train; identity otherwise)
+                   -> load, (augment), assemble with rng(seed, record, epoch)
+"""
+
+from __future__ import annotations
+
+import os
+
+import grain
+import numpy as np
+
+from tofjax.data.augment import AugmentConfig, augment
+from tofjax.data.laser_tof import DataError, load_split, read_entry
+from tofjax.data.sample import assemble_sample
+from tofjax.data.slam_sim import combine_tof_visual
+from tofjax.data.synthetic import intrinsics_for_size
+
+INPUT_MODES = ("tof", "tof_visual")
+
+
+class LaserToFSource:
+    """Records of a LASER-ToF-layout split; load(i) -> dict rgb, tof, visual, gt, K."""
+
+    def __init__(self, root: str, split: str, input_mode: str = "tof", split_file: str | None = None):
+        if input_mode not in INPUT_MODES:
+            raise DataError(f"input_mode: unknown {input_mode!r}; use one of {INPUT_MODES}")
+        path = split_file or os.path.join(root, "split.json")
+        splits = load_split(path)
+        if split not in splits:
+            raise DataError(f"{path}: no split {split!r} (has {sorted(splits)})")
+        self.root, self.input_mode, self.entries = root, input_mode, list(splits[split])
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def load(self, i: int) -> dict:
+        rec = read_entry(self.root, self.entries[i], self.input_mode)
+        h, w = rec["gt"].shape
+        rec["K"] = intrinsics_for_size(h, w)
+        return rec
+
+
+def keep_visual(tof: np.ndarray, visual: np.ndarray, fraction: float, rng: np.random.Generator):
+    """ToF&Visual map keeping `fraction` of its visual-only pixels (the SLAM-degradation protocol)."""
+    if fraction >= 1.0:
+        return visual
+    only = np.flatnonzero((visual > 0) & (tof <= 0))
+    drop = rng.permutation(only)[int(round(fraction * len(only))):]
+    out = visual.copy().ravel()
+    out[drop] = 0.0
+    return out.reshape(visual.shape)
+
+
+class ProcessRecord:
+    """Picklable per-index transform: global index -> one sample dict (see module doc)."""
+
+    def __init__(self, source, *, num_points: int, seed: int, train: bool, visual_keep_fraction: float,
+                 augment_cfg: AugmentConfig | None, records: np.ndarray):
+        self.source, self.num_points, self.seed, self.train = source, num_points, int(seed), train
+        self.visual_keep_fraction = float(visual_keep_fraction)
+        self.augment_cfg = augment_cfg or AugmentConfig()
+        self.records = np.asarray(records, np.int64)   # this shard's record indices
+        self._perm = (None, None)
+
+    def record_for(self, index: int) -> tuple[int, int]:
+        """(record, epoch) of a global index."""
+        n = len(self.records)
+        epoch, pos = divmod(int(index), n)
+        if self.train:
+            cached = self._perm   # one read: reader threads may replace it concurrently
+            if cached[0] != epoch:
+                cached = (epoch, np.random.default_rng([self.seed, epoch, 11]).permutation(n))
+                self._perm = cached
+            pos = int(cached[1][pos])
+        return int(self.records[pos]), epoch
+
+    def __call__(self, index: int, _element=None) -> dict:
+        record, epoch = self.record_for(index)
+        rec = self.source.load(record)
+        sparse = rec["tof"]
+        if rec.get("visual") is not None:
+            # Fixed per record (no epoch): an evaluation protocol must see the same points.
+            vis = keep_visual(rec["tof"], rec["visual"], self.visual_keep_fraction,
+                              np.random.default_rng([self.seed, record, 3]))
+            sparse = combine_tof_visual(rec["tof"], vis)
+        rng = np.random.default_rng([self.seed, record, epoch if self.train else 0])
+        rgb = rec["rgb"].astype(np.float32) / 255.0 if rec["rgb"].dtype == np.uint8 else rec["rgb"]
+        gt, K = rec["gt"], rec["K"]
+        if self.train:
+            rgb, sparse, gt, K = augment(rgb, sparse, gt, K, rng, self.augment_cfg)
+        return assemble_sample(rgb, sparse, gt, K, self.num_points, rng)
+
+
+def _shard(shard_index, shard_count):
+    if shard_index is None or shard_count is None:
+        import jax   # lazily: only the sharding needs it
+        return jax.process_index(), jax.process_count()
+    return int(shard_index), int(shard_count)
+
+
+def make_dataset(source, *, batch_size: int, num_points: int = 2000, seed: int = 0, train: bool = False,
+                 visual_keep_fraction: float = 1.0, num_epochs: int | None = None, worker_count: int = 0,
+                 drop_remainder: bool | None = None, shard_index: int | None = None,
+                 shard_count: int | None = None, augment_cfg: AugmentConfig | None = None,
+                 read_threads: int = 2) -> grain.IterDataset:
+    """grain IterDataset of batch dicts from any source with __len__ and load(i)."""
+    if len(source) == 0:
+        raise DataError("dataset: the split has no records")
+    index, count = _shard(shard_index, shard_count)
+    n = len(source) // count * count   # equal shards: every process runs the same number of steps
+    records = np.arange(n)[index::count]
+    if len(records) == 0:
+        raise DataError(f"dataset: {len(source)} records cannot feed {count} processes")
+    fn = ProcessRecord(source, num_points=num_points, seed=seed, train=train,
+                       visual_keep_fraction=visual_keep_fraction, augment_cfg=augment_cfg, records=records)
+    ds = grain.MapDataset.range(len(records)).repeat(num_epochs).map_with_index(fn)
+    ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=2 * batch_size))
+    if worker_count > 0:
+        ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=worker_count, per_worker_buffer_size=2))
+    return ds.batch(batch_size, drop_remainder=train if drop_remainder is None else drop_remainder)
+
+
+def make_loader(root: str, split: str, *, batch_size: int, num_points: int = 2000, seed: int = 0,
+                train: bool = False, input_mode: str = "tof", visual_keep_fraction: float = 1.0,
+                num_epochs: int | None = None, worker_count: int = 0, drop_remainder: bool | None = None,
+                split_file: str | None = None, **kwargs) -> grain.IterDataset:
+    """Batches of a LASER-ToF-layout dataset at `root` (split JSON root/split.json by default).
+
+    Yields dicts rgb (B,H,W,3), sparse_depth (B,H,W,1), points (B,N,8), point_mask (B,N) bool,
+    gt (B,H,W,1), K (B,4), numpy float32. The iterator is checkpointable
+    (`it.get_state()` / `it.set_state(state)`).
+    """
+    src = LaserToFSource(root, split, input_mode, split_file)
+    return make_dataset(src, batch_size=batch_size, num_points=num_points, seed=seed, train=train,
+                        visual_keep_fraction=visual_keep_fraction, num_epochs=num_epochs,
+                        worker_count=worker_count, drop_remainder=drop_remainder, **kwargs)
