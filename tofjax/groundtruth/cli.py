@@ -1,0 +1,137 @@
+"""`tofjax gt`: reconstruction-based GT PNGs (uint16 mm, LASER-ToF layout) for a pose sequence.
+
+From a map file:
+    tofjax gt --map MAP.ply|.npy --poses POSES.(npy|txt|log) --intrinsics fx,fy,cx,cy|intrinsics.json
+              --height H --width W --out DIR/<sequence>
+From simulated Livox-like scans of a synthetic scene:
+    tofjax gt --simulate hall --seed 0 --frames 20 --height 120 --width 160 --out DIR/<sequence>
+
+Writes <out>/gt/<name>.png (name = 6-digit frame index, or the TUM timestamp when the pose file
+has them), and with --simulate also <out>/poses.txt and optionally the map (--save-map).
+All frames are computed before anything is written, and each file is written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+from .io import read_map, read_poses, write_depth_png, write_ply
+from .pipeline import GT_DEFAULTS, gt_from_map, simulate_map
+from .projection import check_pose
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tofjax gt", description=__doc__.split("\n")[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--map", help="point-cloud map, world frame, metres (.ply or .npy)")
+    src.add_argument("--simulate", metavar="SCENE_KIND", help="simulate LiDAR scans on a synthetic scene")
+    p.add_argument("--poses", help="camera-to-world poses (.npy (F,4,4); .txt 16/12 values a row, TUM, .log)")
+    p.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels, or an intrinsics.json with fx, fy, cx, cy")
+    p.add_argument("--height", type=int, help="image height (default: from intrinsics.json)")
+    p.add_argument("--width", type=int, help="image width (default: from intrinsics.json)")
+    p.add_argument("--out", required=True, help="sequence folder; GT goes to OUT/gt/")
+    p.add_argument("--seed", type=int, default=0, help="--simulate: scene, trajectory and noise seed")
+    p.add_argument("--frames", type=int, default=10, help="--simulate: number of poses")
+    p.add_argument("--step", type=float, default=0.25, help="--simulate: metres between poses")
+    p.add_argument("--points-per-second", type=float, default=GT_DEFAULTS["points_per_second"])
+    p.add_argument("--scans-per-pose", type=int, default=GT_DEFAULTS["scans_per_pose"])
+    p.add_argument("--range-noise", type=float, default=GT_DEFAULTS["range_noise"], help="metres")
+    p.add_argument("--save-map", help="--simulate: also write the accumulated map (.ply or .npy)")
+    p.add_argument("--window", type=int, default=GT_DEFAULTS["window"], help="min-filter window (odd)")
+    p.add_argument("--tau0", type=float, default=GT_DEFAULTS["tau0"], help="min-filter tolerance, metres")
+    p.add_argument("--alpha", type=float, default=GT_DEFAULTS["alpha"], help="min-filter tolerance, x depth")
+    p.add_argument("--max-depth", type=float, default=GT_DEFAULTS["max_depth"], help="metres")
+    return p
+
+
+def _intrinsics(arg, height, width):
+    """Parse --intrinsics; returns (K (4,), height, width)."""
+    if arg is None:
+        raise ValueError("--intrinsics: required with --map (fx,fy,cx,cy or intrinsics.json)")
+    if arg.endswith(".json"):
+        if not os.path.isfile(arg):
+            raise ValueError(f"--intrinsics: {arg}: file not found")
+        d = json.loads(open(arg).read())
+        try:
+            K = [float(d[k]) for k in ("fx", "fy", "cx", "cy")]
+        except KeyError as exc:
+            raise ValueError(f"--intrinsics: {arg}: missing key {exc}") from None
+        height = height if height is not None else d.get("height")
+        width = width if width is not None else d.get("width")
+    else:
+        try:
+            K = [float(x) for x in arg.split(",")]
+        except ValueError:
+            raise ValueError(f"--intrinsics: expected fx,fy,cx,cy, got {arg!r}") from None
+        if len(K) != 4:
+            raise ValueError(f"--intrinsics: expected 4 values fx,fy,cx,cy, got {len(K)}")
+    if height is None or width is None:
+        raise ValueError("--height/--width: required (or give an intrinsics.json that has them)")
+    return np.array(K), int(height), int(width)
+
+
+def _run(args) -> str:
+    filt = dict(window=args.window, tau0=args.tau0, alpha=args.alpha, max_depth=args.max_depth)
+    stamps = None
+    if args.map:
+        if not args.poses:
+            raise ValueError("--poses: required with --map")
+        K, h, w = _intrinsics(args.intrinsics, args.height, args.width)
+        world = read_map(args.map)
+        poses, stamps = read_poses(args.poses)
+        for i, pose in enumerate(poses):
+            check_pose(pose, f"{args.poses}: pose {i}")
+    else:
+        from tofjax.data.synthetic import SCENE_KINDS, camera_trajectory, intrinsics_for_size, make_scene
+
+        if args.simulate not in SCENE_KINDS:
+            raise ValueError(f"--simulate: unknown scene kind {args.simulate!r}; choose from {list(SCENE_KINDS)}")
+        if args.frames < 1:
+            raise ValueError(f"--frames: must be >= 1, got {args.frames}")
+        h = args.height if args.height is not None else 120
+        w = args.width if args.width is not None else 160
+        if h < 1 or w < 1:
+            raise ValueError(f"--height/--width: image size must be >= 1, got {h} x {w}")
+        K = _intrinsics(args.intrinsics, h, w)[0] if args.intrinsics else intrinsics_for_size(h, w)
+        scene = make_scene(args.simulate, args.seed)
+        poses = camera_trajectory(scene, args.frames, args.seed, step=args.step)
+        world = simulate_map(scene, poses, args.seed, points_per_second=args.points_per_second,
+                             scans_per_pose=args.scans_per_pose, range_noise=args.range_noise)
+        if len(world) == 0:
+            raise ValueError(f"--simulate: no LiDAR returns in scene {args.simulate!r}")
+    gts = gt_from_map(world, poses, K, h, w, **filt)   # everything computed before writing
+
+    if stamps is not None:
+        names = [f"{t:.6f}" for t in stamps]
+    else:
+        names = [f"{i:06d}" for i in range(len(poses))]
+    for name, gt in zip(names, gts):
+        write_depth_png(os.path.join(args.out, "gt", f"{name}.png"), gt)
+    if args.simulate:
+        tmp = os.path.join(args.out, "poses.txt.tmp")
+        np.savetxt(tmp, poses.reshape(len(poses), 16), fmt="%.9f",
+                   header="camera-to-world 4x4 row-major per frame, metres, OpenCV camera axes")
+        os.replace(tmp, os.path.join(args.out, "poses.txt"))
+        if args.save_map:
+            if args.save_map.endswith(".npy"):
+                np.save(args.save_map, world.astype(np.float32))
+            else:
+                write_ply(args.save_map, world)
+    dens = float((gts > 0).mean())
+    return (f"tofjax gt: wrote {len(gts)} GT frames ({h}x{w}, mean density {dens:.3f}, "
+            f"{len(world)} map points) to {os.path.join(args.out, 'gt')}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        print(_run(args))
+    except (ValueError, OSError) as exc:
+        print(f"tofjax gt: {exc}", file=sys.stderr)
+        return 2
+    return 0
