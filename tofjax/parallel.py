@@ -14,7 +14,10 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 
 
 def make_mesh() -> jax.sharding.Mesh:
-    return jax.make_mesh((jax.device_count(),), ("data",))
+    # Auto axis types: classic GSPMD propagation. (jax.make_mesh defaults to Explicit axes, under
+    # which every reshape of a sharded array must name its output sharding.)
+    return jax.make_mesh((jax.device_count(),), ("data",),
+                         axis_types=(jax.sharding.AxisType.Auto,))
 
 
 def replicated(mesh) -> NamedSharding:

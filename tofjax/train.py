@@ -118,7 +118,7 @@ def train_step(state: TrainState, batch: dict, scale_weights: jax.Array, dropout
     # Select per leaf rather than lax.cond so both branches stay one fused program.
     kept = jax.tree.map(lambda new, old: jnp.where(finite, new, old), updated, state)
     kept = kept.replace(step=state.step + 1)
-    out = {"loss": loss, "l1": aux["l1_pred"], "l2": aux["l2_pred"], "grad_norm": optax.global_norm(grads),
+    out = {"loss": loss, "l1": aux["l1_pred"], "l2": aux["l2_pred"], "grad_norm": optax.tree.norm(grads),
            "lr": lr_fn(state.step), "finite": finite}
     return kept, out
 
@@ -130,3 +130,130 @@ def eval_step(variables: dict, batch: dict, *, model, max_depth: float) -> dict:
     per = metrics.per_sample_metrics(pred, batch["gt"], max_depth)
     sums, counts = metrics.rel_by_range(pred, batch["gt"], max_depth)
     return {"pred": pred, "per_sample": per, "range_sums": sums, "range_counts": counts}
+
+
+def default_loader_fn() -> Callable:
+    from tofjax.data.pipeline import make_loader
+
+    return make_loader
+
+
+def num_train_samples(config) -> int:
+    """Size of the training split, from the data package (needed for epoch-based schedules)."""
+    from tofjax.data import pipeline
+
+    return int(pipeline.num_samples(config.data.root, config.data.train_split))
+
+
+def resolve_steps_per_epoch(config) -> int:
+    if config.steps_per_epoch > 0:
+        return int(config.steps_per_epoch)
+    n = num_train_samples(config)
+    if n < config.batch_size:
+        raise ValueError(f"{config.data.root}/{config.data.train_split}: {n} samples, fewer than "
+                         f"config.batch_size={config.batch_size}")
+    return n // config.batch_size
+
+
+def validate_config(config) -> None:
+    """One-line errors for values that would otherwise fail deep inside a jitted step."""
+    n = jax.device_count()
+    if config.batch_size % n:
+        raise ValueError(f"config.batch_size={config.batch_size} is not divisible by the {n} devices")
+    if config.on_nonfinite not in ("skip", "stop"):
+        raise ValueError(f"config.on_nonfinite={config.on_nonfinite!r}: use 'skip' or 'stop'")
+    if config.model.max_depth != config.loss.max_depth:
+        log.warning("config.model.max_depth=%s differs from config.loss.max_depth=%s",
+                    config.model.max_depth, config.loss.max_depth)
+
+
+def make_train_step(model, config, steps_per_epoch: int, mesh):
+    """train_step jitted with the state replicated and the batch split over `mesh`."""
+    rep, bsh = parallel.replicated(mesh), parallel.batch_sharding(mesh)
+    fn = functools.partial(train_step, model=model, loss_cfg=config.loss,
+                           lr_fn=learning_rate_fn(config, steps_per_epoch))
+    return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,))
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model=None,
+                       loader_fn: Callable | None = None, progress: bool = True) -> TrainState:
+    """Train (resuming from WORKDIR/checkpoints if present), validate and checkpoint.
+
+    model / loader_fn default to ToFormer(config.model) and tofjax.data.pipeline.make_loader; tests
+    pass small stand-ins. Logs: WORKDIR/train.jsonl, WORKDIR/val.jsonl, WORKDIR/tb/.
+    """
+    from tqdm.auto import tqdm
+
+    from tofjax.evaluate import Evaluator
+    from tofjax.logging_utils import MetricWriter
+
+    validate_config(config)
+    os.makedirs(workdir, exist_ok=True)
+    mesh = parallel.make_mesh()
+    loader_fn = loader_fn or default_loader_fn()
+    model = model if model is not None else build_model(config)
+    spe = resolve_steps_per_epoch(config)
+    total = config.num_train_steps if config.num_train_steps > 0 else config.num_epochs * spe
+
+    train_ds = loader_fn(config.data.root, config.data.train_split, batch_size=config.batch_size,
+                         num_points=config.data.num_points, seed=config.seed, train=True,
+                         input_mode=config.data.input_mode,
+                         visual_keep_fraction=config.data.visual_keep_fraction, num_epochs=None,
+                         worker_count=config.data.worker_count, drop_remainder=True)
+    data_it = iter(train_ds)
+    key = jax.random.PRNGKey(config.seed)
+    init_key, dropout_base = jax.random.split(key)
+    state = parallel.replicate(create_train_state(init_key, config, model, spe), mesh)
+
+    manager = checkpointing.make_manager(workdir, config.keep_checkpoints, config.keep_best)
+    start = 0
+    if manager.latest_step() is not None:
+        state, start = checkpointing.restore(manager, None, state, data_it, config)
+        log.info("resumed %s at step %d", workdir, start)
+    p_train = make_train_step(model, config, spe, mesh)
+    evaluator = Evaluator(config, model, mesh, loader_fn) if config.eval_every_epochs > 0 else None
+    ckpt_every = config.checkpoint_every_steps if config.checkpoint_every_steps > 0 else spe
+    sched = [tuple(r) for r in config.loss.scale_weights]
+    skipped = 0
+    with MetricWriter(workdir, "train") as train_log, MetricWriter(workdir, "val") as val_log:
+        bar = tqdm(range(start, total), initial=start, total=total, desc="train", disable=not progress)
+        for step in bar:
+            epoch = step // spe
+            weights = jnp.asarray(losses.scale_weights_for_epoch(epoch, sched), jnp.float32)
+            batch = parallel.shard_batch(next(data_it), mesh)
+            state, m = p_train(state, batch, weights, jax.random.fold_in(dropout_base, step))
+            m = jax.device_get(m)  # a sync per step: non-finite steps are caught as they happen
+            if not bool(m["finite"]):
+                skipped += 1
+                msg = f"step {step + 1}: non-finite loss {float(m['loss'])} or gradient"
+                if config.on_nonfinite == "stop":
+                    raise NonFiniteError(msg + "; stopping (config.on_nonfinite='stop')")
+                log.warning("%s; update skipped (%d so far)", msg, skipped)
+            done = step + 1
+            if done % config.log_every_steps == 0 or done == total or not bool(m["finite"]):
+                train_log.write_scalars(done, {**{k: v for k, v in m.items()}, "epoch": epoch + 1,
+                                               "skipped_steps": skipped})
+                bar.set_postfix(loss=f"{float(m['loss']):.4f}", epoch=epoch + 1)
+            end_of_epoch = done % spe == 0
+            val_metrics = None
+            if evaluator is not None and ((end_of_epoch and (epoch + 1) % config.eval_every_epochs == 0)
+                                          or done == total):
+                results, _ = evaluator.run({"params": state.params, "batch_stats": state.batch_stats},
+                                           split=config.data.val_split, protocol=_protocol_of(config),
+                                           max_batches=config.eval_max_batches, progress=progress)
+                val_metrics = {k: float(v) for k, v in results["model"]["metrics"].items()}
+                val_log.write_scalars(done, val_metrics)
+            if done % ckpt_every == 0 or done == total or val_metrics is not None:
+                checkpointing.save(manager, done, state, data_it, config,
+                                   metrics={"rmse": val_metrics["rmse"]} if val_metrics else None)
+    manager.wait_until_finished()
+    manager.close()
+    return state
+
+
+def _protocol_of(config) -> str:
+    """Validation protocol matching the training input (visual points kept as configured)."""
+    if config.data.input_mode == "tof":
+        return "tof"
+    keep = float(config.data.visual_keep_fraction)
+    return {1.0: "tof_visual", 0.5: "slam50", 0.2: "slam20", 0.0: "slam0"}.get(keep, "tof_visual")

@@ -1,0 +1,83 @@
+"""Training machinery with stand-in model and loader: determinism, exact resume, non-finite
+handling, the schedule, and 4 fake devices == 1 device on the same global batch."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from standin import REPO, TinyNet, loader_fn_for, make_records, tiny_config
+from tofjax import train
+from tofjax.logging_utils import read_jsonl
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _run_subprocess(workdir, steps, env_extra=None, **overrides):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([REPO, HERE]), **(env_extra or {})}
+    args = [sys.executable, os.path.join(HERE, "standin.py"), str(workdir), str(steps)]
+    args += [f"{k}={v!r}" for k, v in overrides.items()]
+    subprocess.run(args, check=True, env=env, cwd=REPO, capture_output=True, timeout=300)
+
+
+def _losses(workdir):
+    return {r["step"]: r["loss"] for r in read_jsonl(os.path.join(workdir, "train.jsonl"))}
+
+
+def _train(workdir, steps, records=None, **overrides):
+    cfg = tiny_config(num_train_steps=steps, **overrides)
+    records = records or make_records(8, 16, 24, 8)
+    return train.train_and_evaluate(cfg, str(workdir), model=TinyNet(), progress=False,
+                                    loader_fn=loader_fn_for(records))
+
+
+def test_same_seed_same_losses_and_exact_resume(tmp_path):
+    _train(tmp_path / "straight", 6)
+    straight = _losses(tmp_path / "straight")
+    assert sorted(straight) == [1, 2, 3, 4, 5, 6]
+    _train(tmp_path / "resumed", 3)
+    # "process stopped": the second half runs in a fresh interpreter from the checkpoint alone.
+    _run_subprocess(tmp_path / "resumed", 6)
+    resumed = _losses(tmp_path / "resumed")
+    assert sorted(resumed) == [1, 2, 3, 4, 5, 6]
+    for step in range(1, 7):
+        assert resumed[step] == straight[step], (step, resumed[step], straight[step])  # bit for bit
+    assert len(set(straight.values())) > 1  # it actually trains
+
+
+def test_nonfinite_step_is_skipped_or_stops(tmp_path):
+    records = make_records(4, 16, 24, 8, nan_sample=1)  # every batch of 4 holds the NaN sample
+    state = _train(tmp_path / "skip", 2, records=records)
+    rows = read_jsonl(os.path.join(tmp_path / "skip", "train.jsonl"))
+    assert [r["finite"] for r in rows] == [0.0, 0.0] and rows[-1]["skipped_steps"] == 2
+    init = train.create_train_state(jax.random.split(jax.random.PRNGKey(0))[0],
+                                    tiny_config(), TinyNet(), 2)
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), state.params, init.params)
+    assert all(jax.tree.leaves(same)) and int(state.step) == 2
+    with pytest.raises(train.NonFiniteError, match="step 1: non-finite"):
+        _train(tmp_path / "stop", 2, records=records, on_nonfinite="stop")
+
+
+def test_learning_rate_schedule():
+    cfg = tiny_config()
+    cfg.optim.learning_rate, cfg.optim.warmup_epochs, cfg.optim.decay_epochs = 1.0, 1.0, (2, 3)
+    lr = train.learning_rate_fn(cfg, steps_per_epoch=4)
+    got = [float(lr(s)) for s in range(14)]
+    np.testing.assert_allclose(got[:5], [0.25, 0.5, 0.75, 1.0, 1.0])
+    np.testing.assert_allclose(got[7:9], [1.0, 0.5])  # halved from epoch 3 (step 8)
+    np.testing.assert_allclose(got[12:], [0.25, 0.25])
+
+
+def test_four_fake_devices_match_one(tmp_path):
+    _train(tmp_path / "one", 2, checkpoint_every_steps=100)
+    _run_subprocess(tmp_path / "four", 2, env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"},
+                    checkpoint_every_steps=100)
+    with open(tmp_path / "four" / "device_count.txt") as f:
+        assert f.read() == "4"
+    one, four = _losses(tmp_path / "one"), _losses(tmp_path / "four")
+    assert sorted(one) == sorted(four) == [1, 2]
+    # Step 2 depends on step 1's update and BN statistics, so it checks the cross-device means too.
+    np.testing.assert_allclose([four[1], four[2]], [one[1], one[2]], rtol=1e-5)
