@@ -68,7 +68,7 @@ def _signal_ratio(material, cos_inc, illum, rng_m, cfg: ToFConfig):
     # A glossy surface returns its diffuse part plus a mirror lobe only near normal incidence.
     # sqrt(cos): rough real surfaces return more at grazing angles than ideal Lambert.
     diffuse = ir * (1.0 - 0.85 * spec) * np.sqrt(cos_inc)
-    mirror = spec * np.clip((cos_inc - 0.97) / 0.03, 0.0, 1.0) * 2.0
+    mirror = spec * np.clip((cos_inc - 0.995) / 0.005, 0.0, 1.0)
     rho = diffuse + mirror
     return (rho * illum / cfg.reference_reflectivity) * (cfg.max_range / np.maximum(rng_m, 1e-3)) ** 2
 
