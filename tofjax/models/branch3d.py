@@ -65,7 +65,8 @@ class DCNv4(nn.Module):
 class Branch3D(nn.Module):
     """(enc_0 (B, H, W, 64), points (B, N, 8), mask (B, N)) -> X_3d (B, H/2, W/2, 32), extras.
 
-    extras holds the neighbour indices knn_idx_1..3 (B, N, k). `knn_override`, a tuple of three
+    extras holds the neighbour indices knn_idx_1..3 (B, N, k) and the features they were
+    chosen on, knn_features_1..3 (B, N, C). `knn_override`, a tuple of three
     such arrays, replaces tofjax's own kNN (parity runs feed the reference's choice).
     cfg.use_jpp False: the summed descriptors go straight to the output projection, without the
     channel softmax and the two DCNv4 layers (the paper's plain sparse-to-dense projection).
@@ -92,6 +93,7 @@ class Branch3D(nn.Module):
             else:
                 idx = knn_ops.knn(f, cfg.knn_k, mask)
             extras[f"knn_idx_{i + 1}"] = idx
+            extras[f"knn_features_{i + 1}"] = f
             f = EdgeConv(width, name=f"conv{i + 1}")(f, idx, mask, train)
             layer_outputs.append(f)
 

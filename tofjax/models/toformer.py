@@ -46,7 +46,8 @@ ABLATION_ROWS = {
 }
 
 INTERMEDIATES = ("enc_0", "enc_1", "enc_2", "enc_3", "enc_4", "branch3d", "pred_init",
-                 "pred_2", "pred_4", "guide", "conf", "knn_idx_1", "knn_idx_2", "knn_idx_3")
+                 "pred_2", "pred_4", "guide", "conf", "knn_idx_1", "knn_idx_2", "knn_idx_3",
+                 "knn_features_1", "knn_features_2", "knn_features_3")
 
 
 def check_input_size(height: int, width: int) -> None:
