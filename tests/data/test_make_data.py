@@ -1,0 +1,61 @@
+"""make-data determinism and layout; show-sample output."""
+
+import filecmp
+import json
+import os
+
+import cv2
+import numpy as np
+
+from tofjax.cli import main as cli
+from tofjax.data.laser_tof import load_split
+
+
+def tree(root):
+    return sorted(os.path.relpath(os.path.join(d, f), root) for d, _, fs in os.walk(root) for f in fs)
+
+
+def test_layout_split_and_determinism(tiny_dataset, tmp_path):
+    again = tmp_path / "again"
+    assert cli(["make-data", "--out", str(again), "--seed", "3", "--sequences", "4", "--frames", "3",
+                "--height", "48", "--width", "64", "--quiet"]) == 0
+    files = tree(tiny_dataset)
+    assert files == tree(again) and not any(f.endswith(".tmp") for f in files)
+    assert all(filecmp.cmp(os.path.join(tiny_dataset, f), again / f, shallow=False) for f in files)
+    seqs = sorted({f.split("/")[0] for f in files if "/" in f})
+    assert len(seqs) == 4
+    for sub in ("color", "gt", "sparse", "sparse_visual"):
+        img = cv2.imread(os.path.join(tiny_dataset, seqs[0], sub, "000000.png"), cv2.IMREAD_UNCHANGED)
+        assert img.shape[:2] == (48, 64) and img.dtype == (np.uint8 if sub == "color" else np.uint16)
+    split = load_split(os.path.join(tiny_dataset, "split.json"))
+    seq_of = {k: {e["rgb_name"].split("/")[0] for e in v} for k, v in split.items()}
+    assert seq_of["test"] and seq_of["val"] and not (seq_of["test"] | seq_of["val"]) & seq_of["train"]
+    assert sum(len(v) for v in split.values()) == 12
+    # The ToF&Visual map contains the ToF map.
+    e = split["train"][0]
+    tof = cv2.imread(os.path.join(tiny_dataset, e["guide_name"]), cv2.IMREAD_UNCHANGED)
+    vis = cv2.imread(os.path.join(tiny_dataset, e["guide_name"].replace("/sparse/", "/sparse_visual/")),
+                     cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(vis[tof > 0], tof[tof > 0]) and (vis > 0).sum() >= (tof > 0).sum()
+    with open(os.path.join(tiny_dataset, "intrinsics.json")) as f:
+        assert json.load(f)["width"] == 64
+
+
+def test_other_seed_differs(tiny_dataset, tmp_path):
+    out = tmp_path / "s4"
+    assert cli(["make-data", "--out", str(out), "--seed", "4", "--sequences", "2", "--frames", "1",
+                "--height", "48", "--width", "64", "--quiet"]) == 0
+    a = os.path.join(tiny_dataset, "seq000_corridor", "color", "000000.png")
+    assert not filecmp.cmp(a, out / "seq000_corridor" / "color" / "000000.png", shallow=False)
+
+
+def test_bad_arguments(tmp_path):
+    assert cli(["make-data", "--out", str(tmp_path / "x"), "--kinds", "cave", "--quiet"]) == 2
+
+
+def test_show_sample(tiny_dataset, tmp_path):
+    out = tmp_path / "s.png"
+    assert cli(["show-sample", tiny_dataset, "--index", "1", "--out", str(out)]) == 0
+    img = cv2.imread(str(out))
+    assert img.shape[1] == 4 * 64 and img.shape[0] > 48
+    assert cli(["show-sample", tiny_dataset, "--index", "99", "--out", str(out)]) == 1
