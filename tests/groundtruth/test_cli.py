@@ -62,6 +62,8 @@ def test_bad_inputs_give_one_line_errors(tmp_path, capsys):
           "--intrinsics", "20,20,11.5,8.5", "--height", "0", "--width", "24", "--out", str(tmp_path / "o")],
          "image size"),
         (["--simulate", "moon", "--out", str(tmp_path / "o")], "unknown scene kind"),
+        (["--map", str(tmp_path / "ok.npy"), "--poses", str(tmp_path / "poses.npy"), "--window", "4"] + base,
+         "window"),
     ]
     for argv, msg in cases:
         assert main(argv) == 2

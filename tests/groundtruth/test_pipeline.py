@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from tofjax.groundtruth import compare_depth, gt_from_map, simulated_gt
+from tofjax.groundtruth import auto_window, compare_depth, gt_from_map, simulated_gt
 
 from .analytic import PlanesScene, wall
 
@@ -54,3 +54,7 @@ def test_options_and_bad_input():
         simulated_gt(PlanesScene([]), np.eye(4)[None], K, H, W, 0, points_per_second=1000)
     with pytest.raises(ValueError, match="poses\\[1\\]: not a rigid"):
         gt_from_map(np.ones((3, 3)), np.stack([np.eye(4), np.diag([2.0, 1, 1, 1])]), K, H, W)
+
+
+def test_auto_window_grows_with_resolution():
+    assert [auto_window(w) for w in (40, 160, 320, 640)] == [3, 3, 5, 7]

@@ -12,7 +12,7 @@ from .io import read_depth_png, read_map, read_ply, read_poses, write_depth_png,
 from .lidar import (LivoxPattern, ScanFrame, accumulate_map, drift_poses, exact_depth,
                     scan_directions, simulate_scans, voxel_downsample)
 from .occlusion import TABLE3_COLUMNS, compare_depth, density, min_filter_occlusion
-from .pipeline import GT_DEFAULTS, gt_from_map, simulate_map, simulated_gt
+from .pipeline import GT_DEFAULTS, auto_window, gt_from_map, simulate_map, simulated_gt
 from .projection import backproject_depth, check_pose, invert_pose, project_points, transform_points
 
 __all__ = [
@@ -20,6 +20,6 @@ __all__ = [
     "min_filter_occlusion", "density", "compare_depth", "TABLE3_COLUMNS",
     "LivoxPattern", "ScanFrame", "scan_directions", "simulate_scans", "drift_poses",
     "accumulate_map", "voxel_downsample", "exact_depth",
-    "gt_from_map", "simulate_map", "simulated_gt", "GT_DEFAULTS",
+    "gt_from_map", "simulate_map", "simulated_gt", "auto_window", "GT_DEFAULTS",
     "read_map", "read_ply", "write_ply", "read_poses", "write_depth_png", "read_depth_png",
 ]

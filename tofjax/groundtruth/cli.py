@@ -42,7 +42,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--scans-per-pose", type=int, default=GT_DEFAULTS["scans_per_pose"])
     p.add_argument("--range-noise", type=float, default=GT_DEFAULTS["range_noise"], help="metres")
     p.add_argument("--save-map", help="--simulate: also write the accumulated map (.ply or .npy)")
-    p.add_argument("--window", type=int, default=GT_DEFAULTS["window"], help="min-filter window (odd)")
+    p.add_argument("--window", default=GT_DEFAULTS["window"],
+                   help="min-filter window: odd integer, or auto (3 at 160 px wide, 5 at 320, 7 at 640)")
     p.add_argument("--tau0", type=float, default=GT_DEFAULTS["tau0"], help="min-filter tolerance, metres")
     p.add_argument("--alpha", type=float, default=GT_DEFAULTS["alpha"], help="min-filter tolerance, x depth")
     p.add_argument("--max-depth", type=float, default=GT_DEFAULTS["max_depth"], help="metres")
@@ -76,7 +77,13 @@ def _intrinsics(arg, height, width):
 
 
 def _run(args) -> str:
-    filt = dict(window=args.window, tau0=args.tau0, alpha=args.alpha, max_depth=args.max_depth)
+    window = args.window
+    if window != "auto":
+        try:
+            window = int(window)
+        except ValueError:
+            raise ValueError(f"--window: expected an odd integer or 'auto', got {window!r}") from None
+    filt = dict(window=window, tau0=args.tau0, alpha=args.alpha, max_depth=args.max_depth)
     stamps = None
     if args.map:
         if not args.poses:

@@ -16,9 +16,9 @@ about z^2 / (f h) per row); a fixed tolerance would eat far floors and walls.
 
 Choices and why (defaults; all configurable):
 * window 3 (3x3): the window must be wider than the holes of a foreground surface in the
-  projected map, or background points in the middle of a hole survive; the LiDAR maps
-  simulated here leave holes of 1-2 pixels at 160x120-320x240, which 3x3 closes (5x5 suits
-  sparser maps or larger images). Bigger windows cost density twice: edge erosion
+  projected map, or background points in the middle of a hole survive. Holes grow in pixels
+  with the image size: for the simulated LiDAR maps 3x3 suffices at 160x120, 5x5 is needed
+  at 320x240 and 7x7 at 640x480 (`pipeline.auto_window`, the GT pipeline's default). Bigger windows cost density twice: edge erosion
   (background pixels within w // 2 pixels of a foreground edge go too) and slanted surfaces
   (the z step across the window grows with w).
 * tau0 = 0.10 m: a few times the LiDAR's ~2 cm range noise plus map registration error.

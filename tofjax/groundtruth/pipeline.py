@@ -8,7 +8,20 @@ from .lidar import LivoxPattern, accumulate_map, drift_poses, simulate_scans, vo
 from .occlusion import min_filter_occlusion
 from .projection import as_intrinsics, check_points, check_pose, check_size, project_points
 
-__all__ = ["gt_from_map", "simulate_map", "simulated_gt", "GT_DEFAULTS"]
+__all__ = ["gt_from_map", "simulate_map", "simulated_gt", "auto_window", "GT_DEFAULTS"]
+
+
+def auto_window(width: int) -> int:
+    """Min-filter window for an image `width` pixels wide: 3 at 160, 5 at 320, 7 at 640.
+
+    For a fixed map the holes between projected points grow in pixels with the resolution, so
+    the window must too. Calibrated on the static-vs-motion study (maps of ~1.5 M points):
+    these are the smallest windows that bring the share of leaked background pixels to
+    <= 0.1 %; see experiments/gt_study.py. Pass an explicit window for much denser or
+    sparser maps.
+    """
+    steps = int(round(np.log2(max(float(width), 80.0) / 80.0)))
+    return 2 * max(steps, 1) + 1
 
 # Defaults of `simulated_gt`; every key can be overridden through **options.
 GT_DEFAULTS = dict(
@@ -22,21 +35,22 @@ GT_DEFAULTS = dict(
     drift_translation_per_m=0.0,  # odometry error of the map (0 = perfect registration)
     drift_rotation_deg_per_m=0.0,
     voxel=0.0,                    # map voxel averaging, metres (0 = keep every point)
-    window=3,
+    window="auto",              # odd int, or "auto" = auto_window(width)
     tau0=0.10,
     alpha=0.10,
     max_depth=40.0,
 )
 
 
-def gt_from_map(points_world, poses, K, height: int, width: int, *, window: int = 3,
+def gt_from_map(points_world, poses, K, height: int, width: int, *, window="auto",
                 tau0: float = 0.10, alpha: float = 0.10, max_depth: float = 40.0) -> np.ndarray:
     """Project a world map into each pose and remove occluded points.
 
     Args:
       points_world: (M, 3) metres. poses: (F, 4, 4) or (4, 4) camera-to-world.
       K: (fx, fy, cx, cy) pixels or 3x3. height, width: pixels.
-      window, tau0, alpha: min-filter parameters (see `occlusion.min_filter_occlusion`).
+      window, tau0, alpha: min-filter parameters (see `occlusion.min_filter_occlusion`);
+        window "auto" picks `auto_window(width)`.
       max_depth: points beyond this z (metres) are not projected.
 
     Returns:
@@ -50,6 +64,8 @@ def gt_from_map(points_world, poses, K, height: int, width: int, *, window: int 
         raise ValueError(f"poses: expected (F, 4, 4) with F >= 1, got {poses.shape}")
     h, w = check_size(height, width)
     K = as_intrinsics(K)
+    if window == "auto":
+        window = auto_window(w)
     out = np.zeros((len(poses), h, w), np.float32)
     for i, pose in enumerate(poses):
         check_pose(pose, f"poses[{i}]")

@@ -161,8 +161,8 @@ def save_figure(results: list[dict], path, window: int | None = None) -> None:
         both = (maps["motion"] > 0) & (r["exact"] > 0)
         err = np.where(both, np.abs(maps["motion"] - r["exact"]), np.nan)
         im = ax_row[3].imshow(err, cmap="magma", vmin=0, vmax=0.3, interpolation="nearest")
-        ax_row[3].set_title(f"|D_motion - exact| ({win}x{win}), RMSE "
-                            f"{scores['D_motion vs exact']['rmse']:.2f} m", fontsize=9)
+        ax_row[3].set_title(f"|D_motion - exact| ({win}x{win})\nRMSE "
+                            f"{scores['D_motion vs exact']['rmse']:.2f} m", fontsize=8)
         fig.colorbar(im, ax=ax_row[3], fraction=0.046, pad=0.02, label="error (m), clipped 0.3")
         for ax in ax_row:
             ax.set_xticks([])
