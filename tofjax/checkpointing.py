@@ -83,6 +83,25 @@ def check_compatible(saved: dict, config: ml_collections.ConfigDict, where: str)
                     f"this config has {section}.{key}={b.get(key)!r}")
 
 
+def resolve_step(manager: ocp.CheckpointManager, which: str | int | None) -> int:
+    """"latest" / None, "best" (lowest validation RMSE) or a step number -> an existing step."""
+    steps = sorted(manager.all_steps())
+    if not steps:
+        raise CheckpointError(f"{manager.directory}: no checkpoint found")
+    if which in (None, "", "latest"):
+        return steps[-1]
+    if which == "best":
+        best = manager.best_step()
+        return steps[-1] if best is None else int(best)
+    try:
+        step = int(which)
+    except ValueError:
+        raise CheckpointError(f"--checkpoint {which!r}: use latest, best or a step number") from None
+    if step not in steps:
+        raise CheckpointError(f"{manager.directory}: no checkpoint for step {step} (have {steps})")
+    return step
+
+
 def read_config(manager: ocp.CheckpointManager, step: int) -> dict:
     """The config JSON saved with `step`."""
     where = os.path.join(str(manager.directory), str(step))
@@ -111,9 +130,10 @@ def restore(manager: ocp.CheckpointManager, step: int | None, target_state: Any,
     where = os.path.join(str(manager.directory), str(step))
     if config is not None:
         check_compatible(read_config(manager, step), config, where)
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target_state)
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target_state)  # arrays or ShapeDtypeStructs
     items = {"state": ocp.args.StandardRestore(abstract)}
-    if data_iterator is not None:
+    # A converted reference checkpoint has no data position: training then starts the data afresh.
+    if data_iterator is not None and os.path.isdir(os.path.join(where, "dataset")):
         items["dataset"] = grain.checkpoint.CheckpointRestore(data_iterator)
     try:
         restored = manager.restore(step, args=ocp.args.Composite(**items))

@@ -115,3 +115,53 @@ def _collect_panels(panels: dict, batch: dict, preds: dict, num_panels: int) -> 
             panels.setdefault(key, []).append(np.asarray(batch[key][j]))
         for m, p in preds.items():
             panels.setdefault(f"pred/{m}", []).append(np.asarray(p[j]))
+
+
+def load_checkpoint(workdir: str, checkpoint: str | int | None = None, mesh=None):
+    """Restore a run for inference -> (config, model, variables, step). Checks before it builds."""
+    from tofjax import train
+
+    if not os.path.isdir(workdir):
+        raise checkpointing.CheckpointError(f"{workdir}: no such workdir")
+    if not os.path.isdir(checkpointing.checkpoint_dir(workdir)):
+        raise checkpointing.CheckpointError(f"{workdir}: no checkpoints folder (train first)")
+    manager = checkpointing.make_manager(workdir, read_only=True)
+    step = checkpointing.resolve_step(manager, checkpoint)
+    config = ml_collections.ConfigDict(checkpointing.read_config(manager, step))
+    mesh = mesh or parallel.make_mesh()
+    model = train.build_model(config)
+    target = train.abstract_train_state(config, model, 1, mesh)
+    state, step = checkpointing.restore(manager, step, target)
+    manager.close()
+    return config, model, {"params": state.params, "batch_stats": state.batch_stats}, step
+
+
+def evaluate_workdir(workdir: str, *, split: str = "test", protocols: Sequence[str] = ("tof",),
+                     checkpoint: str | int | None = None, data_root: str | None = None,
+                     methods: Sequence[str] = ("model",) + baselines.BASELINES, max_batches: int = -1,
+                     num_panels: int = 4, out_dir: str | None = None, progress: bool = True) -> dict:
+    """Evaluate a checkpoint of `workdir` under each protocol; write one report folder per protocol.
+
+    Returns {protocol: {"results": ..., "paths": ...}}. Reports go to
+    out_dir (default WORKDIR/eval/step_<k>)/<split>_<protocol>/.
+    """
+    from tofjax import report
+
+    mesh = parallel.make_mesh()
+    methods = ("model",) + tuple(m for m in methods if m != "model")
+    config, model, variables, step = load_checkpoint(workdir, checkpoint, mesh)
+    if data_root:
+        config.data.root = data_root
+    evaluator = Evaluator(config, model, mesh)
+    out_dir = out_dir or os.path.join(workdir, "eval", f"step_{step}")
+    summary = {}
+    for protocol in protocols:
+        results, panels = evaluator.run(variables, split=split, protocol=protocol, methods=methods,
+                                        max_batches=max_batches, num_panels=num_panels, progress=progress)
+        where = os.path.join(out_dir, f"{split}_{protocol}")
+        meta = {"workdir": os.path.abspath(workdir), "step": step, "split": split, "protocol": protocol,
+                "data_root": config.data.root, "config_name": config.get("name", "")}
+        paths = report.write_eval_report(where, results, panels, title=f"{split} / {protocol} (step {step})",
+                                         max_depth=float(config.model.max_depth), meta=meta)
+        summary[protocol] = {"results": results, "paths": paths}
+    return summary

@@ -95,6 +95,14 @@ def create_train_state(rng: jax.Array, config: ml_collections.ConfigDict, model,
                              batch_stats=variables.get("batch_stats", {}))
 
 
+def abstract_train_state(config, model, steps_per_epoch: int, mesh) -> TrainState:
+    """The TrainState's shapes/dtypes (replicated on `mesh`) without compiling the model init."""
+    shapes = jax.eval_shape(lambda k: create_train_state(k, config, model, steps_per_epoch),
+                            jax.random.PRNGKey(0))
+    rep = parallel.replicated(mesh)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep), shapes)
+
+
 def train_step(state: TrainState, batch: dict, scale_weights: jax.Array, dropout_key: jax.Array,
                *, model, loss_cfg, lr_fn: Callable) -> tuple[TrainState, dict]:
     """One AdamW step on the global batch. Non-finite loss/gradients leave params and optimiser
@@ -140,9 +148,9 @@ def default_loader_fn() -> Callable:
 
 def num_train_samples(config) -> int:
     """Size of the training split, from the data package (needed for epoch-based schedules)."""
-    from tofjax.data import pipeline
+    from tofjax.data.pipeline import LaserToFSource
 
-    return int(pipeline.num_samples(config.data.root, config.data.train_split))
+    return len(LaserToFSource(config.data.root, config.data.train_split, config.data.input_mode))
 
 
 def resolve_steps_per_epoch(config) -> int:

@@ -1,0 +1,1 @@
+"""`tofjax train | eval | predict | convert`: each module has `main(argv) -> int`."""

@@ -1,0 +1,54 @@
+"""`tofjax convert --torch CKPT --out WORKDIR [--config C]`: a reference (torch) checkpoint ->
+an orbax checkpoint at step 0 of WORKDIR, with a fresh AdamW state, ready for eval, predict or
+fine-tuning with `tofjax train --workdir WORKDIR` (the data then starts from the beginning)."""
+
+from __future__ import annotations
+
+import os
+
+from tofjax.commands.common import UsageError, one_line_errors, parse, require
+
+DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+                              "experiments", "configs", "laser_tof.py")
+
+
+def _define(fv):
+    from absl import flags
+
+    flags.DEFINE_string("torch", None, "reference state dict: .npz, or .pt/.pth (needs torch)", flag_values=fv)
+    flags.DEFINE_string("out", None, "workdir to create", flag_values=fv)
+
+
+@one_line_errors("tofjax convert")
+def main(argv: list[str]) -> int:
+    if not any(a == "--config" or a.startswith("--config=") for a in argv):
+        argv = list(argv) + ["--config", DEFAULT_CONFIG]
+    fv = parse("tofjax convert", argv, _define, with_config=True)
+    require(fv, "torch", "out")
+    if not os.path.isfile(fv.torch):
+        raise UsageError(f"--torch {fv.torch}: no such file")
+    import jax
+    import jax.numpy as jnp
+
+    from tofjax import checkpointing, parallel, train
+    from tofjax.interop.torch_convert import convert_state_dict, load_state_dict
+
+    config = fv.config
+    if os.path.isdir(checkpointing.checkpoint_dir(fv.out)) and os.listdir(checkpointing.checkpoint_dir(fv.out)):
+        raise UsageError(f"--out {fv.out}: already holds checkpoints; choose a new folder")
+    variables = convert_state_dict(load_state_dict(fv.torch), train.model_config_from(config), source=fv.torch)
+    model = train.build_model(config)
+    mesh = parallel.make_mesh()
+    target = train.abstract_train_state(config, model, 1, mesh)
+    params = jax.tree.map(lambda t, v: jnp.asarray(v, t.dtype), target.params, variables["params"])
+    stats = jax.tree.map(lambda t, v: jnp.asarray(v, t.dtype), target.batch_stats, variables.get("batch_stats", {}))
+    state = train.TrainState(step=jnp.zeros((), target.step.dtype), apply_fn=model.apply, params=params,
+                             tx=target.tx, opt_state=target.tx.init(params), batch_stats=stats)
+    state = parallel.replicate(state, mesh)
+    manager = checkpointing.make_manager(fv.out)
+    checkpointing.save(manager, 0, state, None, config)
+    manager.wait_until_finished()
+    manager.close()
+    n = sum(x.size for x in jax.tree.leaves(params))
+    print(f"tofjax convert: {fv.torch} -> {checkpointing.checkpoint_dir(fv.out)}/0 ({n:,} parameters)")
+    return 0

@@ -1,0 +1,47 @@
+"""`tofjax eval --workdir W [--checkpoint latest|best|STEP] --split test --protocol P`.
+
+P is one of tof, tof_visual, slam50, slam20, slam0, or "all". The network and the classical
+baselines are scored on the same batches; metrics JSON, a markdown table, panels and the
+REL-by-range plot go to W/eval/step_<k>/<split>_<protocol>/ (or --out).
+"""
+
+from __future__ import annotations
+
+from tofjax.commands.common import UsageError, one_line_errors, parse, require
+
+
+def _define(fv):
+    from absl import flags
+
+    flags.DEFINE_string("workdir", None, "run folder written by `tofjax train`", flag_values=fv)
+    flags.DEFINE_string("checkpoint", "latest", "latest, best (validation RMSE) or a step number", flag_values=fv)
+    flags.DEFINE_string("split", "test", "dataset split", flag_values=fv)
+    flags.DEFINE_string("protocol", "tof", "tof, tof_visual, slam50, slam20, slam0 or all", flag_values=fv)
+    flags.DEFINE_string("data_root", None, "dataset folder (default: the one in the checkpoint's config)",
+                        flag_values=fv)
+    flags.DEFINE_string("baselines", "nearest,idw", "comma list of classical baselines, or none", flag_values=fv)
+    flags.DEFINE_integer("max_batches", -1, "-1: the whole split", flag_values=fv)
+    flags.DEFINE_integer("num_panels", 4, "PNG panels for the first samples", flag_values=fv)
+    flags.DEFINE_string("out", None, "report folder (default under the workdir)", flag_values=fv)
+    flags.DEFINE_bool("progress", True, "show a progress bar", flag_values=fv)
+
+
+@one_line_errors("tofjax eval")
+def main(argv: list[str]) -> int:
+    fv = parse("tofjax eval", argv, _define)
+    require(fv, "workdir")
+    from tofjax import evaluate, report
+
+    protocols = list(evaluate.PROTOCOLS) if fv.protocol == "all" else [p.strip() for p in fv.protocol.split(",")]
+    for p in protocols:
+        if p not in evaluate.PROTOCOLS:
+            raise UsageError(f"--protocol {p!r}: use one of {', '.join(evaluate.PROTOCOLS)} or all")
+    extra = () if fv.baselines in ("", "none") else tuple(b.strip() for b in fv.baselines.split(","))
+    summary = evaluate.evaluate_workdir(
+        fv.workdir, split=fv.split, protocols=protocols, checkpoint=fv.checkpoint, data_root=fv.data_root,
+        methods=("model",) + extra, max_batches=fv.max_batches, num_panels=fv.num_panels,
+        out_dir=fv.out, progress=fv.progress)
+    for protocol, item in summary.items():
+        print(report.markdown_table(item["results"], f"{fv.split} / {protocol}"))
+        print(f"report: {item['paths']['markdown']}")
+    return 0

@@ -1,0 +1,27 @@
+"""`tofjax train --config C --workdir W [--config.x=...]`: train, resuming W if it has checkpoints."""
+
+from __future__ import annotations
+
+import logging
+
+from tofjax.commands.common import one_line_errors, parse, require
+
+
+def _define(fv):
+    from absl import flags
+
+    flags.DEFINE_string("workdir", None, "run folder: checkpoints, logs, TensorBoard", flag_values=fv)
+    flags.DEFINE_bool("progress", True, "show a progress bar", flag_values=fv)
+
+
+@one_line_errors("tofjax train")
+def main(argv: list[str]) -> int:
+    fv = parse("tofjax train", argv, _define, with_config=True)
+    require(fv, "workdir")
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from tofjax import train
+
+    config = fv.config
+    train.train_and_evaluate(config, fv.workdir, progress=fv.progress)
+    print(f"tofjax train: done; checkpoints in {fv.workdir}/checkpoints, logs in {fv.workdir}/train.jsonl")
+    return 0
