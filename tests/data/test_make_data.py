@@ -59,3 +59,15 @@ def test_show_sample(tiny_dataset, tmp_path):
     img = cv2.imread(str(out))
     assert img.shape[1] == 4 * 64 and img.shape[0] > 48
     assert cli(["show-sample", tiny_dataset, "--index", "99", "--out", str(out)]) == 1
+
+
+def test_reconstruction_gt_source(tmp_path):
+    import pytest
+    gt_mod = pytest.importorskip("tofjax.groundtruth")
+    if not hasattr(gt_mod, "simulated_gt"):
+        pytest.skip("tofjax.groundtruth.simulated_gt not available yet")
+    out = tmp_path / "rec"
+    assert cli(["make-data", "--out", str(out), "--seed", "1", "--sequences", "2", "--frames", "2",
+                "--height", "48", "--width", "64", "--gt-source", "reconstruction", "--quiet"]) == 0
+    gt = cv2.imread(str(out / "seq000_corridor" / "gt" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    assert gt.dtype == np.uint16 and gt.shape == (48, 64) and (gt > 0).any()
