@@ -84,8 +84,8 @@ def test_tof_visual_and_keep_fraction(tiny_dataset):
     assert np.array_equal(half, again)
 
 
-def test_livingroom_as_test_set():
-    src = LivingRoomSource("/work/shared/data/livingroom_seq", max_range=1.5, input_mode="tof_visual")
+def test_livingroom_as_test_set(shared_dir):
+    src = LivingRoomSource(str(shared_dir / "data" / "livingroom_seq"), max_range=1.5, input_mode="tof_visual")
     assert len(src) == 5
     rec = src.load(0)
     assert rec["tof"].max() <= 1.5 * 1.05 and (rec["tof"] > 0).mean() < (rec["gt"] > 0).mean()
