@@ -72,7 +72,8 @@ def learning_rate_fn(config: ml_collections.ConfigDict, steps_per_epoch: int) ->
     """
     o = config.optim
     warmup = max(int(round(o.warmup_epochs * steps_per_epoch)), 1)
-    boundaries = jnp.asarray([int(e) * steps_per_epoch for e in o.decay_epochs] or [2**31 - 1])
+    # numpy, not jnp: this closure outlives any trace it is first built in (eval_shape).
+    boundaries = np.asarray([int(e) * steps_per_epoch for e in o.decay_epochs] or [2**31 - 1])
 
     def schedule(step):
         s = jnp.asarray(step, jnp.float32)
@@ -211,13 +212,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
     data_it = iter(train_ds)
     key = jax.random.PRNGKey(config.seed)
     init_key, dropout_base = jax.random.split(key)
-    state = parallel.replicate(create_train_state(init_key, config, model, spe), mesh)
-
     manager = checkpointing.make_manager(workdir, config.keep_checkpoints, config.keep_best)
-    start = 0
-    if manager.latest_step() is not None:
-        state, start = checkpointing.restore(manager, None, state, data_it, config)
+    start, latest = 0, manager.latest_step()
+    if latest is not None:  # resume: check the config first, then restore without initialising
+        where = os.path.join(str(manager.directory), str(latest))
+        checkpointing.check_compatible(checkpointing.read_config(manager, latest), config, where)
+        state, start = checkpointing.restore(manager, latest, abstract_train_state(config, model, spe, mesh),
+                                             data_it, config)
         log.info("resumed %s at step %d", workdir, start)
+    else:
+        state = parallel.replicate(create_train_state(init_key, config, model, spe), mesh)
     p_train = make_train_step(model, config, spe, mesh)
     evaluator = Evaluator(config, model, mesh, loader_fn) if config.eval_every_epochs > 0 else None
     ckpt_every = config.checkpoint_every_steps if config.checkpoint_every_steps > 0 else spe

@@ -21,6 +21,9 @@ class UsageError(Exception):
 def parse(prog: str, argv: list[str], define: Callable[[flags.FlagValues], None],
           with_config: bool = False, config_required: bool = True) -> flags.FlagValues:
     """Define flags with `define(fv)`, parse argv, return the FlagValues. Errors -> UsageError."""
+    from absl import logging as absl_logging
+
+    absl_logging.set_verbosity(absl_logging.ERROR)  # orbax's informational warnings are noise here
     fv = flags.FlagValues()
     argv = list(argv)
     if with_config:
