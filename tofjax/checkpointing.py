@@ -46,7 +46,9 @@ def make_manager(workdir: str, keep: int = 3, keep_best: int = 1, read_only: boo
                  keep_checkpoints_without_metrics=False),
     ])
     options = ocp.CheckpointManagerOptions(
-        preservation_policy=policy, create=not read_only, read_only=read_only,
+        preservation_policy=policy, create=not read_only,
+        # best_fn makes orbax write the metrics next to each step (read back by resolve_step).
+        best_fn=lambda m: m["rmse"], best_mode="min", keep_checkpoints_without_metrics=True, read_only=read_only,
         enable_async_checkpointing=asynchronous, cleanup_tmp_directories=not read_only)
     handlers = {
         "state": ocp.StandardCheckpointHandler(),
@@ -90,9 +92,9 @@ def resolve_step(manager: ocp.CheckpointManager, which: str | int | None) -> int
         raise CheckpointError(f"{manager.directory}: no checkpoint found")
     if which in (None, "", "latest"):
         return steps[-1]
-    if which == "best":
-        best = manager.best_step()
-        return steps[-1] if best is None else int(best)
+    if which == "best":  # lowest validation RMSE among the checkpoints saved with metrics
+        scored = [(m["rmse"], s) for s in steps if (m := manager.metrics(s)) and "rmse" in m]
+        return min(scored)[1] if scored else steps[-1]
     try:
         step = int(which)
     except ValueError:

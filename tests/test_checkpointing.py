@@ -1,0 +1,85 @@
+"""Checkpoint retention, atomic saves, corrupt checkpoints and config mismatches (stand-in model)."""
+
+import os
+
+import grain
+import jax
+import numpy as np
+import pytest
+
+from standin import TinyNet, loader_fn_for, make_records, tiny_config
+from tofjax import checkpointing, parallel, train
+
+
+@pytest.fixture(scope="module")
+def state():
+    cfg = tiny_config()
+    return parallel.replicate(train.create_train_state(jax.random.PRNGKey(0), cfg, TinyNet(), 2),
+                              parallel.make_mesh())
+
+
+def _iterator():
+    return iter(grain.MapDataset.range(10).batch(2).to_iter_dataset())
+
+
+def test_keeps_last_n_and_best_by_rmse(tmp_path, state):
+    mgr = checkpointing.make_manager(str(tmp_path), keep=2, keep_best=1)
+    for step, rmse in zip(range(1, 6), [5.0, 1.0, 4.0, 3.0, 2.5]):
+        checkpointing.save(mgr, step, state, _iterator(), tiny_config(), metrics={"rmse": rmse})
+    mgr.wait_until_finished()
+    assert sorted(mgr.all_steps()) == [2, 4, 5]
+    assert checkpointing.resolve_step(mgr, "best") == 2
+    assert checkpointing.resolve_step(mgr, "latest") == 5
+
+
+def test_restore_round_trip_with_data_position(tmp_path, state):
+    mgr = checkpointing.make_manager(str(tmp_path))
+    it = _iterator()
+    next(it), next(it)
+    checkpointing.save(mgr, 7, state, it, tiny_config())
+    fresh = _iterator()
+    restored, step = checkpointing.restore(mgr, None, state, fresh, tiny_config())
+    assert step == 7 and np.array_equal(next(fresh), [4, 5])
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), restored.params, state.params)
+    assert all(jax.tree.leaves(same))
+
+
+class _Exploding:
+    """An iterator whose state cannot be read: the save fails after the arrays are written."""
+
+    def get_state(self):
+        raise RuntimeError("disk full (simulated)")
+
+
+def test_failed_save_is_never_latest(tmp_path, state):
+    mgr = checkpointing.make_manager(str(tmp_path))
+    checkpointing.save(mgr, 1, state, _iterator(), tiny_config())
+    with pytest.raises(Exception):
+        checkpointing.save(mgr, 2, state, _Exploding(), tiny_config())
+    assert checkpointing.make_manager(str(tmp_path)).latest_step() == 1
+    restored, step = checkpointing.restore(checkpointing.make_manager(str(tmp_path)), None, state)
+    assert step == 1
+
+
+def test_corrupt_checkpoint_is_a_one_line_error(tmp_path, state):
+    mgr = checkpointing.make_manager(str(tmp_path))
+    checkpointing.save(mgr, 3, state, _iterator(), tiny_config())
+    state_dir = os.path.join(tmp_path, "checkpoints", "3", "state")
+    for root, _, files in os.walk(state_dir):
+        for name in files:
+            with open(os.path.join(root, name), "wb") as f:
+                f.write(b"garbage")
+    with pytest.raises(checkpointing.CheckpointError) as err:
+        checkpointing.restore(checkpointing.make_manager(str(tmp_path)), None, state)
+    assert "corrupt" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_checkpoint_from_another_config_is_refused(tmp_path):
+    records = make_records(8, 16, 24, 8)
+    cfg = tiny_config(num_train_steps=1)
+    train.train_and_evaluate(cfg, str(tmp_path), model=TinyNet(), progress=False,
+                             loader_fn=loader_fn_for(records))
+    other = tiny_config(num_train_steps=2, **{"model.knn_k": 10})
+    with pytest.raises(checkpointing.CheckpointError, match=r"model.knn_k=20.*model.knn_k=10"):
+        train.train_and_evaluate(other, str(tmp_path), model=TinyNet(), progress=False,
+                                 loader_fn=loader_fn_for(records))
