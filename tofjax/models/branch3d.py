@@ -45,20 +45,34 @@ class EdgeConv(nn.Module):
         return jnp.max(nn.leaky_relu(y, 0.2), axis=2)             # (B, N, C_out)
 
 
+def _offset_mask_bias_init(groups: int, modulation: float):
+    """Zero offsets; every modulation scalar `modulation` (the reference's init is all zeros)."""
+    def init(key, shape, dtype=jnp.float32):
+        del key
+        is_mod = (jnp.arange(shape[0]) % 27 >= 18) & (jnp.arange(shape[0]) < groups * 27)
+        return jnp.where(is_mod, modulation, 0.0).astype(dtype)
+    return init
+
+
 class DCNv4(nn.Module):
     """DCNv4 (3x3, `groups` groups, no softmax): value_proj, offset_mask, sampling, output_proj.
 
-    offset_mask has ceil(groups * 27 / 8) * 8 outputs (112 for 4 groups; the last 4 unused)
-    and starts at zero, so the layer starts as a plain (modulation-free) 3x3 gather.
+    offset_mask has ceil(groups * 27 / 8) * 8 outputs (112 for 4 groups; the last 4 unused).
+    Its weights start at zero. With the reference's all-zero bias the modulation is zero, the
+    layer's output is constant and, behind a train-mode BatchNorm, no gradient reaches the 3D
+    branch at all; `modulation_init` 1/9 (the tofjax default) starts each group as a 3x3 mean.
     """
     groups: int = DCN_GROUPS
+    modulation_init: float = 0.0
 
     @nn.compact
     def __call__(self, x):
         c = x.shape[-1]
         n_om = -(-self.groups * 27 // 8) * 8
         value = nn.Dense(c, name="value_proj")(x)
-        om = nn.Dense(n_om, kernel_init=nn.initializers.zeros, name="offset_mask")(x)
+        om = nn.Dense(n_om, kernel_init=nn.initializers.zeros,
+                      bias_init=_offset_mask_bias_init(self.groups, self.modulation_init),
+                      name="offset_mask")(x)
         return nn.Dense(c, name="output_proj")(sampling.dcnv4_sample(value, om, self.groups))
 
 
@@ -103,7 +117,7 @@ class Branch3D(nn.Module):
         if cfg.use_jpp:
             grid = jax.nn.softmax(grid, axis=-1)
             for name in ("dcn5", "dcn6"):
-                grid = DCNv4(name=f"{name}.0")(grid)
+                grid = DCNv4(modulation_init=cfg.dcn_modulation_init, name=f"{name}.0")(grid)
                 grid = nn.leaky_relu(batch_norm(train, f"{name}.1")(grid), 0.2)
         grid = conv(64, 1, "conv7.0", use_bias=False)(grid)
         return conv(32, 1, "conv7.1", use_bias=False)(grid), extras

@@ -11,6 +11,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from tofjax.models.decoder import Decoder
 from tofjax.models.encoder import Encoder
@@ -26,6 +27,10 @@ def model_config() -> ml_collections.ConfigDict:
     cfg.point_features = "reference"  # "reference" [v-240, u-320, x, y, z, r, g, b] | "scaled"
     cfg.use_branch3d = True      # the 3D point branch (X_3d concatenated into stage 0)
     cfg.use_jpp = True           # JPP: channel softmax + two DCNv4 layers on the pooled grid
+    # Initial DCNv4 modulation. The reference initialises it to 0, which leaves the 3D branch
+    # without gradient when training from scratch (see branch3d.DCNv4); 1/9 starts as a 3x3
+    # mean. Irrelevant for converted weights.
+    cfg.dcn_modulation_init = 1.0 / 9.0
     cfg.use_mxca = True          # stage-0 XCA over [X_2d | X_3d]; False: over X_2d only
     cfg.use_spn = True           # DySPN refinement; False: pred = pred_init
     cfg.spn_iterations = 3
@@ -48,6 +53,31 @@ ABLATION_ROWS = {
 INTERMEDIATES = ("enc_0", "enc_1", "enc_2", "enc_3", "enc_4", "branch3d", "pred_init",
                  "pred_2", "pred_4", "guide", "conf", "knn_idx_1", "knn_idx_2", "knn_idx_3",
                  "knn_features_1", "knn_features_2", "knn_features_3")
+
+
+def example_batch(batch_size: int, height: int, width: int, num_points: int,
+                  seed: int = 0, valid_points: int | None = None) -> dict[str, np.ndarray]:
+    """A random but well-formed batch (for init, benchmarks and tests), numpy float32.
+
+    Depth 0.5-5 m on ~5 % of pixels, points at random pixels with unit-focal back-projection;
+    the last `num_points - valid_points` points are zero padding with point_mask False.
+    """
+    rng = np.random.default_rng(seed)
+    valid = num_points if valid_points is None else valid_points
+    depth = rng.uniform(0.5, 5.0, (batch_size, height, width, 1)).astype(np.float32)
+    sparse = np.where(rng.random(depth.shape) < 0.05, depth, 0.0).astype(np.float32)
+    v = rng.integers(0, height, (batch_size, num_points))
+    u = rng.integers(0, width, (batch_size, num_points))
+    z = depth[np.arange(batch_size)[:, None], v, u, 0]
+    rgb = rng.random((batch_size, height, width, 3)).astype(np.float32)
+    colour = rgb[np.arange(batch_size)[:, None], v, u]
+    points = np.concatenate([np.stack([v - 240.0, u - 320.0, (u - width / 2) * z / width,
+                                       (v - height / 2) * z / width, z], -1), colour], -1)
+    mask = np.arange(num_points)[None, :] < valid
+    points = np.where(mask[..., None], points, 0.0).astype(np.float32)
+    return {"rgb": rgb, "sparse_depth": sparse, "points": points,
+            "point_mask": np.broadcast_to(mask, (batch_size, num_points)).copy(),
+            "gt": depth, "K": np.tile(np.float32([width, width, width / 2, height / 2]), (batch_size, 1))}
 
 
 def check_input_size(height: int, width: int) -> None:
