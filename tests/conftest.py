@@ -1,15 +1,36 @@
 """Shared test setup.
 
+The read-only reference material lives in ../shared beside the repo (CI lays it out the same).
+
 The full model takes tens of seconds to compile on CPU, so all tests (and the subprocesses and
 notebook kernels they start, which inherit the environment) share one persistent XLA compilation
 cache: a program compiled once in the session is loaded from disk afterwards. Set before jax is
 imported by any test module.
 """
 
+from __future__ import annotations
+
 import os
 import tempfile
+from pathlib import Path
 
+import pytest
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
 _CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                                os.path.join(tempfile.gettempdir(), "tofjax-test-xla-cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED = REPO_ROOT.parent / "shared"
+FIXTURES = SHARED / "reference" / "fixtures"
+REFERENCE_STATE_DICT = FIXTURES / "ref_b1_128x160_seed0_state_dict.npz"
+REFERENCE_IO = FIXTURES / "ref_b1_128x160_seed0_io.npz"
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    if not SHARED.is_dir():
+        pytest.fail(f"{SHARED} is missing: the tests need the read-only shared/ folder beside the repo")
+    return SHARED
