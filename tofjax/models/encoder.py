@@ -24,12 +24,23 @@ STAGE_DILATIONS = ((1, 2, 3), (1, 2, 3), (1, 2, 1, 2, 3), (1, 2, 3, 1, 2, 4, 6))
 NUM_HEADS = 8
 
 
+def drop_path(module: nn.Module, branch: jax.Array, rate: float, train: bool) -> jax.Array:
+    """Stochastic depth: zero a residual branch per sample with probability `rate` (training
+    only), rescaling survivors by 1/(1 - rate). Draws from the module's "drop_path" rng."""
+    if not train or rate <= 0.0:
+        return branch
+    keep = jax.random.bernoulli(module.make_rng("drop_path"), 1.0 - rate,
+                                (branch.shape[0],) + (1,) * (branch.ndim - 1))
+    return jnp.where(keep, branch / (1.0 - rate), 0.0)
+
+
 class DilatedConv(nn.Module):
     """SDC block: depthwise dilated 3x3, BN, Linear(C->6C) GELU Linear(6C->C), layer scale, residual.
 
     (The reference also owns an unused LayerNorm `norm` here; it is not created.)
     """
     dilation: int
+    drop_path_rate: float = 0.0
 
     @nn.compact
     def __call__(self, x, train: bool = False):
@@ -39,7 +50,7 @@ class DilatedConv(nn.Module):
         y = nn.Dense(6 * c, name="pwconv1")(y)
         y = nn.Dense(c, name="pwconv2")(gelu(y))
         gamma = self.param("gamma", nn.initializers.constant(1e-6), (c,))
-        return x + gamma * y
+        return x + drop_path(self, gamma * y, self.drop_path_rate, train)
 
 
 class XCA(nn.Module):
@@ -77,6 +88,7 @@ class LGFI(nn.Module):
     num_heads: int = NUM_HEADS
     use_pos_emb: bool = False
     attend_channels: int | None = None
+    drop_path_rate: float = 0.0
 
     @nn.compact
     def __call__(self, x, train: bool = False):
@@ -94,21 +106,39 @@ class LGFI(nn.Module):
         y = nn.LayerNorm(epsilon=LN_EPS, name="norm")(tokens)
         y = nn.Dense(c, name="pwconv2")(gelu(nn.Dense(6 * c, name="pwconv1")(y)))
         gamma = self.param("gamma", nn.initializers.constant(1e-6), (c,))
-        return x + (gamma * y).reshape(b, h, w, c)
+        return x + drop_path(self, (gamma * y).reshape(b, h, w, c), self.drop_path_rate, train)
 
 
 class Stage(nn.Module):
-    """SDC blocks with the given dilations ("0".."n-1"), then one LGFI ("n")."""
+    """SDC blocks with the given dilations ("0".."n-1"), then one LGFI ("n").
+
+    `drop_path_rates` gives each of the n + 1 blocks its stochastic-depth rate.
+    """
     dilations: Sequence[int]
     use_pos_emb: bool = False
     attend_channels: int | None = None
+    drop_path_rates: Sequence[float] | None = None
 
     @nn.compact
     def __call__(self, x, train: bool = False):
+        n = len(self.dilations)
+        rates = self.drop_path_rates or (0.0,) * (n + 1)
         for i, d in enumerate(self.dilations):
-            x = DilatedConv(d, name=str(i))(x, train)
-        lgfi = LGFI(NUM_HEADS, self.use_pos_emb, self.attend_channels, name=str(len(self.dilations)))
+            x = DilatedConv(d, rates[i], name=str(i))(x, train)
+        lgfi = LGFI(NUM_HEADS, self.use_pos_emb, self.attend_channels, rates[n], name=str(n))
         return lgfi(x, train)
+
+
+def stage_drop_path_rates(rate: float) -> list[tuple[float, ...]]:
+    """Rates rising linearly from 0 to `rate` over all encoder blocks, split per stage."""
+    sizes = [len(d) + 1 for d in STAGE_DILATIONS]
+    total = sum(sizes)
+    flat = [rate * i / max(1, total - 1) for i in range(total)]
+    out, start = [], 0
+    for size in sizes:
+        out.append(tuple(flat[start:start + size]))
+        start += size
+    return out
 
 
 class Encoder(nn.Module):
@@ -145,12 +175,13 @@ class Encoder(nn.Module):
             attend = None if cfg.use_mxca else s.shape[-1]
         else:
             x, attend = s, None
+        rates = stage_drop_path_rates(cfg.drop_path_rate)
         feat = Stage(STAGE_DILATIONS[0], use_pos_emb=True, attend_channels=attend,
-                     name="stages.0")(x, train)
+                     drop_path_rates=rates[0], name="stages.0")(x, train)
         out["enc_1"] = feat
         for i in range(1, 4):
             s = BasicBlock(STAGE_DIMS[i], stride=2, ratio=16, name=f"downsample_layer{i}.0")(
                 jnp.concatenate([s, feat, x_down[i - 1]], axis=-1), train)
-            feat = Stage(STAGE_DILATIONS[i], name=f"stages.{i}")(s, train)
+            feat = Stage(STAGE_DILATIONS[i], drop_path_rates=rates[i], name=f"stages.{i}")(s, train)
             out[f"enc_{i + 1}"] = feat
         return out

@@ -34,6 +34,9 @@ def model_config() -> ml_collections.ConfigDict:
     cfg.use_mxca = True          # stage-0 XCA over [X_2d | X_3d]; False: over X_2d only
     cfg.use_spn = True           # DySPN refinement; False: pred = pred_init
     cfg.spn_iterations = 3
+    # Stochastic depth over the encoder's SDC/LGFI blocks (linear 0 -> rate), training only;
+    # > 0 needs a "drop_path" rng in apply(). 0 = off.
+    cfg.drop_path_rate = 0.0
     return cfg
 
 
