@@ -64,3 +64,14 @@ def test_bad_files(tmp_path):
     (tmp_path / "broken.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="broken.npz"):
         torch_convert.load_state_dict(str(tmp_path / "broken.npz"))
+
+
+def test_torch_checkpoint_with_net(state_dict, tmp_path):
+    """A reference training checkpoint ({"net": state_dict, ...}, DataParallel prefixes)."""
+    torch = pytest.importorskip("torch", reason="the optional torch extra reads .pt files")
+    net = {f"module.{k}": torch.from_numpy(np.array(v)) for k, v in state_dict.items()}
+    path = tmp_path / "model_00080.pt"
+    torch.save({"net": net, "epoch": 80}, path)
+    loaded = torch_convert.load_state_dict(str(path))
+    assert set(loaded) == set(state_dict)
+    np.testing.assert_array_equal(loaded["decoder.dec6.0.0.weight"], state_dict["decoder.dec6.0.0.weight"])
