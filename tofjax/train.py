@@ -198,6 +198,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
 
     validate_config(config)
     os.makedirs(workdir, exist_ok=True)
+    manager = checkpointing.make_manager(workdir, config.keep_checkpoints, config.keep_best)
+    latest = manager.latest_step()
+    if latest is not None:  # a checkpoint of another model config is refused before any work
+        where = os.path.join(str(manager.directory), str(latest))
+        checkpointing.check_compatible(checkpointing.read_config(manager, latest), config, where)
     mesh = parallel.make_mesh()
     loader_fn = loader_fn or default_loader_fn()
     model = model if model is not None else build_model(config)
@@ -212,11 +217,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
     data_it = iter(train_ds)
     key = jax.random.PRNGKey(config.seed)
     init_key, dropout_base = jax.random.split(key)
-    manager = checkpointing.make_manager(workdir, config.keep_checkpoints, config.keep_best)
-    start, latest = 0, manager.latest_step()
-    if latest is not None:  # resume: check the config first, then restore without initialising
-        where = os.path.join(str(manager.directory), str(latest))
-        checkpointing.check_compatible(checkpointing.read_config(manager, latest), config, where)
+    start = 0
+    if latest is not None:  # resume: restore into the abstract state, no init compile needed
         state, start = checkpointing.restore(manager, latest, abstract_train_state(config, model, spe, mesh),
                                              data_it, config)
         log.info("resumed %s at step %d", workdir, start)
