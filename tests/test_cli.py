@@ -23,10 +23,22 @@ FIXTURE = os.path.join(os.path.dirname(REPO), "shared", "reference", "fixtures",
 
 @pytest.fixture(scope="module")
 def demo_dir(tmp_path_factory):
-    work = str(tmp_path_factory.mktemp("demo"))
-    rc = demo.main(["--workdir", work, "--sequences", "3", "--frames", "2", "--steps", "1",
-                    "--num_panels", "1", "--progress=false"] + TINY)
-    assert rc == 0
+    """One tiny demo run per test session, shared by the pytest-xdist workers through a file lock
+    in their common temp folder (each worker would otherwise compile and train on its own)."""
+    import fcntl
+
+    base = tmp_path_factory.getbasetemp()
+    # xdist workers get <session>/popen-gwN as base; without xdist the base is the session folder.
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    work = str(shared / "shared_demo")
+    with open(shared / "shared_demo.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not os.path.exists(os.path.join(work, "report", "README.md")):
+            shutil.rmtree(work, ignore_errors=True)
+            rc = demo.main(["--workdir", work, "--sequences", "3", "--frames", "2", "--steps", "1",
+                            "--num_panels", "1", "--progress=false"] + TINY)
+            assert rc == 0
+        fcntl.flock(lock, fcntl.LOCK_UN)
     return work
 
 

@@ -81,3 +81,19 @@ def test_four_fake_devices_match_one(tmp_path):
     assert sorted(one) == sorted(four) == [1, 2]
     # Step 2 depends on step 1's update and BN statistics, so it checks the cross-device means too.
     np.testing.assert_allclose([four[1], four[2]], [one[1], one[2]], rtol=1e-5)
+
+
+@pytest.mark.parametrize("name,arg", [("laser_tof", None), ("nyu", None), ("synthetic_demo", None),
+                                      ("ablation", "A"), ("ablation", "F")])
+def test_configs_load_and_match_the_paper(name, arg):
+    from standin import load_config
+
+    c = load_config(name, arg)
+    assert c.data.height % 16 == 0 and c.data.width % 16 == 0 and c.model.knn_k == 20
+    if name == "laser_tof":
+        assert (c.data.height, c.data.width, c.data.num_points, c.batch_size, c.num_epochs) == (480, 640, 2000, 12, 80)
+        assert (c.optim.learning_rate, c.optim.weight_decay, tuple(c.optim.decay_epochs)) == (1.5e-4, 0.01, (28, 36, 48, 60, 72))
+    if name == "ablation":
+        from tofjax.models.toformer import ABLATION_ROWS
+
+        assert all(c.model[k] == v for k, v in ABLATION_ROWS[arg].items())

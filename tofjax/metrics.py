@@ -3,6 +3,8 @@
 Each metric is computed per sample over pixels with gt > VALID_EPS and then averaged over samples
 (`MetricAccumulator`). Depths in metres inside; RMSE and MAE are reported in millimetres like the
 paper, iRMSE / iMAE in 1/km (the KITTI convention), REL and the deltas are unitless.
+iRMSE / iMAE follow the reference (1/(pred + 1e-8)), so a prediction of exactly 0 on a valid
+pixel dominates them (an untrained network shows huge values there).
 The functions are jnp code and accept numpy arrays, so the model and the classical baselines are
 scored by exactly the same code.
 """

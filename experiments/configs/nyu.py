@@ -1,7 +1,8 @@
 """NYU-Depth-v2 protocol of the paper: 304x228 crops, 500 depth samples drawn uniformly from GT.
 
-Everything else follows laser_tof.py except the depth range (10 m indoors). Note: the crop height
-228 is not a multiple of 16; the loader pads / the model must accept it (see the data docs).
+Everything else follows laser_tof.py except the depth range (10 m indoors). The model needs sizes
+divisible by 16, so the paper's 228 rows are centre-cropped to 224 (ToFormer's own suggestion).
+NYU is read by tofjax.data.nyu; make_loader expects the LASER-ToF layout, so convert NYU first.
 """
 
 import os
@@ -15,7 +16,7 @@ def get_config():
     c = base_config()
     c.name = "nyu"
     c.data.root = "data/nyu"
-    c.data.height = 228
+    c.data.height = 224  # paper: 228, cropped to a multiple of 16
     c.data.width = 304
     c.data.num_points = 500  # the 500 uniform samples are also the only sparse input
     c.data.input_mode = "tof"  # sparse/ holds the 500 uniform GT samples for NYU
