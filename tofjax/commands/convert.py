@@ -22,7 +22,7 @@ def _define(fv):
 @one_line_errors("tofjax convert")
 def main(argv: list[str]) -> int:
     if not any(a == "--config" or a.startswith("--config=") for a in argv):
-        argv = list(argv) + ["--config", DEFAULT_CONFIG]
+        argv = ["--config", DEFAULT_CONFIG] + list(argv)
     fv = parse("tofjax convert", argv, _define, with_config=True)
     require(fv, "torch", "out")
     if not os.path.isfile(fv.torch):
