@@ -21,7 +21,7 @@ class _Branch(nn.Module):
 
 def test_drop_path_drops_whole_samples_and_rescales():
     x = jnp.ones((2000, 2, 2, 3))
-    y = np.asarray(_Branch(0.25).apply({}, x, True, rngs={"drop_path": jax.random.key(0)}))
+    y = np.asarray(_Branch(0.25).apply({}, x, True, rngs={"dropout": jax.random.key(0)}))
     per_sample = y.reshape(2000, -1)
     assert np.all((per_sample == 0).all(1) | np.isclose(per_sample, 1 / 0.75).all(1))
     assert abs((per_sample[:, 0] == 0).mean() - 0.25) < 0.04

@@ -26,10 +26,10 @@ NUM_HEADS = 8
 
 def drop_path(module: nn.Module, branch: jax.Array, rate: float, train: bool) -> jax.Array:
     """Stochastic depth: zero a residual branch per sample with probability `rate` (training
-    only), rescaling survivors by 1/(1 - rate). Draws from the module's "drop_path" rng."""
+    only), rescaling survivors by 1/(1 - rate). Draws from the "dropout" rng."""
     if not train or rate <= 0.0:
         return branch
-    keep = jax.random.bernoulli(module.make_rng("drop_path"), 1.0 - rate,
+    keep = jax.random.bernoulli(module.make_rng("dropout"), 1.0 - rate,
                                 (branch.shape[0],) + (1,) * (branch.ndim - 1))
     return jnp.where(keep, branch / (1.0 - rate), 0.0)
 

@@ -35,7 +35,7 @@ def model_config() -> ml_collections.ConfigDict:
     cfg.use_spn = True           # DySPN refinement; False: pred = pred_init
     cfg.spn_iterations = 3
     # Stochastic depth over the encoder's SDC/LGFI blocks (linear 0 -> rate), training only;
-    # > 0 needs a "drop_path" rng in apply(). 0 = off.
+    # > 0 needs a "dropout" rng in apply(). 0 = off.
     cfg.drop_path_rate = 0.0
     return cfg
 
