@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 
 from tofjax.commands.common import UsageError, one_line_errors, parse, require
@@ -68,13 +69,23 @@ def main(argv: list[str]) -> int:
     data_root = os.path.join(fv.workdir, "data")
     run_dir = os.path.join(fv.workdir, "run")
     report_dir = os.path.join(fv.workdir, "report")
-    if not os.path.exists(os.path.join(data_root, "split.json")):
+    args = ["--out", data_root, "--sequences", str(fv.sequences), "--frames", str(fv.frames),
+            "--height", str(config.data.height), "--width", str(config.data.width), "--seed", str(config.seed)]
+    stamp = os.path.join(data_root, "demo_make_data_args.json")
+    if os.path.exists(os.path.join(data_root, "split.json")):
+        # Re-running a demo reuses its data, but never data made with other arguments.
+        made_with = json.load(open(stamp, encoding="utf-8")) if os.path.exists(stamp) else None
+        if made_with != args:
+            raise UsageError(f"{data_root} holds a dataset made with other arguments; "
+                             "use a new --workdir or delete that folder")
+        print(f"[1/4] synthetic data: reusing {data_root}")
+    else:
         print(f"[1/4] synthetic data -> {data_root}")
-        args = ["--out", data_root, "--sequences", str(fv.sequences), "--frames", str(fv.frames),
-                "--height", str(config.data.height), "--width", str(config.data.width), "--seed", str(config.seed)]
         rc = make_data.main(args + ([] if fv.progress else ["--quiet"]))
         if rc:
             raise UsageError(f"make-data failed with status {rc}")
+        with open(stamp, "w", encoding="utf-8") as f:
+            json.dump(args, f)
     config.data.root = data_root
     if fv.steps > 0:
         config.num_train_steps = fv.steps
