@@ -4,8 +4,10 @@ Parameter count, FLOPs from XLA's cost analysis, compile time, latency and peak 
 eval-mode forward pass (batch 1) per image size, printed as a table and written as JSON.
 
 XLA counts 2 FLOPs per multiply-add in convolutions and matmuls and also counts element-wise
-work (activations, norms, softmax, sampling), so its figure is comparable to the paper's
-507.49 GFLOPs (~2 x 254 G MACs of convolutions and linear layers) up to that element-wise share.
+work (activations, norms, softmax, sampling). The paper's 507.49 GFLOPs is 2 x ~254 G MACs of
+convolutions and linear layers counted the torch-profiler way, a stride-2 transposed convolution
+as a dense one over its output (4x its true work); `tofjax.flops.count_macs` reports both
+conventions: at 480x640, 230.2 G true MACs and 253.8 G (507.6 GFLOPs) in the paper's convention.
 """
 
 from __future__ import annotations
@@ -57,6 +59,9 @@ def bench_size(model, variables, config, h: int, w: int, n: int, repeats: int) -
     t0 = time.perf_counter()
     compiled = fwd.lower(variables, batch).compile()
     compile_s = time.perf_counter() - t0
+    from tofjax.flops import count_macs
+
+    macs = count_macs(lambda v, b: model.apply(v, b, train=False)["pred"], variables, batch)
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     mem = compiled.memory_analysis()
@@ -73,6 +78,7 @@ def bench_size(model, variables, config, h: int, w: int, n: int, repeats: int) -
     elif mem is not None:  # CPU: XLA's static estimate of the program's buffers
         peak = int(mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
     return {"height": h, "width": w, "points": n, "gflops": float(cost.get("flops", float("nan"))) / 1e9,
+            "gmacs": macs["macs"] / 1e9, "gflops_torch_convention": 2 * macs["macs_torch_convention"] / 1e9,
             "compile_s": compile_s, "latency_ms": 1000 * float(np.median(times)), "peak_memory_mb": (peak or 0) / 2**20,
             "memory_source": "device peak_bytes_in_use" if stats and "peak_bytes_in_use" in (stats or {}) else "XLA memory_analysis"}
 
@@ -102,10 +108,12 @@ def main(argv: list[str]) -> int:
     with open(fv.out, "w", encoding="utf-8") as f:
         json.dump(result, f, indent=2)
     print(f"parameters: {n_params:,} (paper 7,610,537); device {result['device']} ({result['backend']})")
-    print("| size | points | GFLOPs (XLA) | compile [s] | latency [ms] | peak memory [MiB] |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    print("| size | points | GFLOPs (XLA) | GMACs | GFLOPs (paper convention) | compile [s] | latency [ms] "
+          "| peak memory [MiB] |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
-        print(f"| {r['height']}x{r['width']} | {r['points']} | {r['gflops']:.2f} | {r['compile_s']:.1f} | "
-              f"{r['latency_ms']:.1f} | {r['peak_memory_mb']:.0f} |")
+        print(f"| {r['height']}x{r['width']} | {r['points']} | {r['gflops']:.2f} | {r['gmacs']:.2f} | "
+              f"{r['gflops_torch_convention']:.2f} | {r['compile_s']:.1f} | {r['latency_ms']:.1f} | "
+              f"{r['peak_memory_mb']:.0f} |")
     print(f"written: {fv.out}")
     return 0
