@@ -84,3 +84,21 @@ def test_parity_command_bad_input_is_one_line(tmp_path, capsys):
     code = parity.main(["--state-dict", str(tmp_path / "none.npz"), "--io", str(tmp_path / "io.npz")])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "missing input arrays" in err and len(err.splitlines()) == 1
+
+
+def test_batch_of_two_matches_per_sample(reference):
+    """The fixture twice in one batch (the second with its points in reverse order and the
+    reference's neighbour indices remapped): both samples reproduce the reference."""
+    io, cfg, variables = reference
+    n = io["pc"].shape[2]
+    rev = np.arange(n)[::-1]
+    inverse = np.argsort(rev)
+    io2 = {k: np.concatenate([io[k], io[k]], 0) for k in ("rgb", "dep")}
+    io2["pc"] = np.concatenate([io["pc"], io["pc"][:, :, rev]], 0)
+    knn = tuple(np.concatenate([io[k], inverse[io[k][:, rev]]], 0) for k in parity.KNN_KEYS)
+    out = parity.run_model(variables, cfg, parity.io_to_batch(io2), knn)
+    for b in range(2):
+        for name in ("branch3d", "enc_4", "pred"):
+            scale = max(1.0, float(np.abs(io[name]).max()))
+            tol = 1e-3 if name == "pred" else 1e-4 * scale
+            assert float(np.abs(out[name][b] - io[name][0]).max()) < tol, (b, name)
