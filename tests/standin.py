@@ -81,7 +81,8 @@ def loader_fn_for(records):
     """A make_loader stand-in over in-memory records (same keyword API)."""
 
     def make_loader(root, split, *, batch_size, num_points=2000, seed=0, train=False, input_mode="tof",
-                    visual_keep_fraction=1.0, num_epochs=None, worker_count=0, drop_remainder=None):
+                    visual_keep_fraction=1.0, num_epochs=None, worker_count=0, drop_remainder=None,
+                    **source_kwargs):
         ds = grain.MapDataset.source(records)
         if train:
             ds = ds.shuffle(seed=seed)

@@ -41,12 +41,15 @@ def make_eval_loader(config, split: str, protocol: str, loader_fn: Callable | No
     """The deterministic (no augmentation, one epoch, no dropped remainder) loader of a split."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; known: {', '.join(PROTOCOLS)}")
+    from tofjax.train import data_source_kwargs
+
     input_mode, keep = PROTOCOLS[protocol]
     loader_fn = loader_fn or default_loader_fn()
     return loader_fn(config.data.root, split, batch_size=batch_size or config.eval_batch_size,
                      num_points=config.data.num_points, seed=config.seed, train=False,
                      input_mode=input_mode, visual_keep_fraction=keep, num_epochs=1,
-                     worker_count=config.data.worker_count, drop_remainder=False)
+                     worker_count=config.data.worker_count, drop_remainder=False,
+                     **data_source_kwargs(config))
 
 
 class Evaluator:

@@ -147,11 +147,18 @@ def default_loader_fn() -> Callable:
     return make_loader
 
 
+def data_source_kwargs(config) -> dict:
+    """What the loader needs besides the split to find and check the records (format, size)."""
+    d = config.data
+    return {"data_format": d.format, "image_size": (d.height, d.width), "nyu_samples": d.nyu_samples}
+
+
 def num_train_samples(config) -> int:
     """Size of the training split, from the data package (needed for epoch-based schedules)."""
-    from tofjax.data.pipeline import LaserToFSource
+    from tofjax.data.pipeline import num_samples
 
-    return len(LaserToFSource(config.data.root, config.data.train_split, config.data.input_mode))
+    return num_samples(config.data.root, config.data.train_split, input_mode=config.data.input_mode,
+                       seed=config.seed, **data_source_kwargs(config))
 
 
 def resolve_steps_per_epoch(config) -> int:
@@ -213,7 +220,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
                          num_points=config.data.num_points, seed=config.seed, train=True,
                          input_mode=config.data.input_mode,
                          visual_keep_fraction=config.data.visual_keep_fraction, num_epochs=None,
-                         worker_count=config.data.worker_count, drop_remainder=True)
+                         worker_count=config.data.worker_count, drop_remainder=True,
+                         **data_source_kwargs(config))
     data_it = iter(train_ds)
     key = jax.random.PRNGKey(config.seed)
     init_key, dropout_base = jax.random.split(key)

@@ -15,6 +15,8 @@ def get_config() -> ml_collections.ConfigDict:
     # Data: a dataset directory in the layout written by `tofjax make-data` (see CONTRACTS.md).
     c.data = d = ml_collections.ConfigDict()
     d.root = "data/laser_tof"
+    d.format = "laser_tof"  # "laser_tof" (color/ gt/ sparse/ folders + split.json) or "nyu" (.h5)
+    d.nyu_samples = 500  # NYU only: uniform GT samples drawn as the sparse input
     d.height = 480  # pixels; H and W must be divisible by 16 (encoder downsamples 4 times)
     d.width = 640
     d.num_points = 2000  # N, points fed to the 3D branch (subsampled / zero-padded with a mask)

@@ -2,7 +2,7 @@
 
 Everything else follows laser_tof.py except the depth range (10 m indoors). The model needs sizes
 divisible by 16, so the paper's 228 rows are centre-cropped to 224 (ToFormer's own suggestion).
-NYU is read by tofjax.data.nyu; make_loader expects the LASER-ToF layout, so convert NYU first.
+The .h5 files and their split JSON (root/split.json) are read by tofjax.data.nyu.
 """
 
 import os
@@ -16,10 +16,11 @@ def get_config():
     c = base_config()
     c.name = "nyu"
     c.data.root = "data/nyu"
+    c.data.format = "nyu"
     c.data.height = 224  # paper: 228, cropped to a multiple of 16
     c.data.width = 304
     c.data.num_points = 500  # the 500 uniform samples are also the only sparse input
-    c.data.input_mode = "tof"  # sparse/ holds the 500 uniform GT samples for NYU
+    c.data.input_mode = "tof"  # the 500 uniform GT samples are the only sparse input
     c.model.max_depth = 10.0
     c.loss.max_depth = 10.0
     return c

@@ -130,3 +130,28 @@ def test_read_depth_png_units(tmp_path):
     p = str(tmp_path / "d.png")
     cv2.imwrite(p, np.full((4, 4), 1234, np.uint16))
     np.testing.assert_allclose(read_depth_png(p), 1.234)
+
+
+def test_nyu_through_the_loader_at_the_model_size(tmp_path):
+    """data_format="nyu": 224x304 crops (multiple of 16), 500 samples inside the crop, points."""
+    rng = np.random.default_rng(1)
+    for name in ("a.h5", "b.h5"):
+        write_h5(tmp_path / name, rng.integers(0, 255, (3, 480, 640), dtype=np.uint8),
+                 rng.uniform(0.5, 8, (480, 640)).astype(np.float32))
+    (tmp_path / "split.json").write_text(json.dumps({"train": ["a.h5", "b.h5"]}))
+    b = next(iter(make_loader(str(tmp_path), "train", batch_size=2, num_points=500,
+                              data_format="nyu", image_size=(224, 304))))
+    assert b["rgb"].shape == (2, 224, 304, 3) and b["gt"].shape == (2, 224, 304, 1)
+    assert [(s > 0).sum() for s in b["sparse_depth"]] == [500, 500]
+    assert b["point_mask"].all()
+    # cy moved by the extra 2 rows cropped from 228 to 224 (and by the 304x228 centre crop).
+    np.testing.assert_allclose(b["K"][0, 3], 253.736166 / 2 - (240 - 224) // 2, atol=1e-3)
+    one_line_error(lambda: make_loader(str(tmp_path), "train", batch_size=1, data_format="kitti"),
+                   "kitti")
+
+
+def test_loader_checks_the_configured_image_size(tiny_dataset):
+    it = iter(make_loader(tiny_dataset, "train", batch_size=1, num_points=16, image_size=(64, 96)))
+    with pytest.raises(Exception) as exc:
+        next(it)
+    assert "the config expects 64x96" in str(exc.value) or "64x96" in repr(exc.value.__cause__)

@@ -61,19 +61,23 @@ def read_nyu_h5(path: str) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(rgb.transpose(1, 2, 0)), check_depth(depth, path)
 
 
-def nyu_protocol(rgb, depth, K, num_samples: int, rng: np.random.Generator):
-    """Half size, centre crop 304x228, num_samples uniform valid depth samples.
+def nyu_protocol(rgb, depth, K, num_samples: int, rng: np.random.Generator,
+                 crop_hw: tuple[int, int] = (CROP_H, CROP_W)):
+    """Half size, centre crop (default 304x228), num_samples uniform valid depth samples.
 
-    Returns rgb (228,304,3) uint8, sparse (228,304), depth (228,304) metres, K (4,).
+    `crop_hw` (224, 304) gives the model its multiple-of-16 size; the samples are drawn inside
+    the final crop, so there are always num_samples of them (where the GT has that many).
+    Returns rgb (h,w,3) uint8, sparse (h,w), depth (h,w) metres, K (4,) for the crop.
     """
+    crop_h, crop_w = crop_hw
     h, w = depth.shape
     h2, w2 = h // 2, w // 2
     rgb = cv2.resize(rgb, (w2, h2), interpolation=cv2.INTER_LINEAR)
     depth = cv2.resize(depth, (w2, h2), interpolation=cv2.INTER_NEAREST)
-    if h2 < CROP_H or w2 < CROP_W:
-        raise DataError(f"NYU frame {w}x{h}: too small for the {CROP_W}x{CROP_H} crop at half size")
-    y0, x0 = (h2 - CROP_H) // 2, (w2 - CROP_W) // 2
-    rgb, depth = rgb[y0:y0 + CROP_H, x0:x0 + CROP_W], depth[y0:y0 + CROP_H, x0:x0 + CROP_W]
+    if h2 < crop_h or w2 < crop_w:
+        raise DataError(f"NYU frame {w}x{h}: too small for the {crop_w}x{crop_h} crop at half size")
+    y0, x0 = (h2 - crop_h) // 2, (w2 - crop_w) // 2
+    rgb, depth = rgb[y0:y0 + crop_h, x0:x0 + crop_w], depth[y0:y0 + crop_h, x0:x0 + crop_w]
     fx, fy, cx, cy = np.asarray(K, np.float64) * np.array([w2 / w, h2 / h, w2 / w, h2 / h])
     valid = np.flatnonzero(depth > 0)
     pick = rng.choice(valid, size=min(num_samples, len(valid)), replace=False)
@@ -85,11 +89,13 @@ def nyu_protocol(rgb, depth, K, num_samples: int, rng: np.random.Generator):
 class NyuSource:
     """NYUv2 records for pipeline.make_dataset; load(i) -> rgb, tof (500 samples), visual None, gt, K."""
 
-    def __init__(self, root: str, split_file: str, split: str, num_samples: int = 500, seed: int = 0):
+    def __init__(self, root: str, split_file: str, split: str, num_samples: int = 500, seed: int = 0,
+                 crop_hw: tuple[int, int] = (CROP_H, CROP_W)):
         splits = load_nyu_split(split_file)
         if split not in splits:
             raise DataError(f"{split_file}: no split {split!r}")
         self.root, self.files, self.num_samples, self.seed = root, splits[split], num_samples, int(seed)
+        self.crop_hw = tuple(int(v) for v in crop_hw)
 
     def __len__(self) -> int:
         return len(self.files)
@@ -98,5 +104,5 @@ class NyuSource:
         path = os.path.join(self.root, self.files[i])
         rgb, depth = read_nyu_h5(path)
         rgb, sparse, depth, K = nyu_protocol(rgb, depth, NYU_K, self.num_samples,
-                                             np.random.default_rng([self.seed, i, 500]))
+                                             np.random.default_rng([self.seed, i, 500]), self.crop_hw)
         return {"rgb": rgb, "tof": sparse, "visual": None, "gt": depth, "K": K}

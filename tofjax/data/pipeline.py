@@ -23,12 +23,14 @@ from tofjax.data.slam_sim import combine_tof_visual
 from tofjax.data.synthetic import intrinsics_for_size
 
 INPUT_MODES = ("tof", "tof_visual")
+DATA_FORMATS = ("laser_tof", "nyu")
 
 
 class LaserToFSource:
     """Records of a LASER-ToF-layout split; load(i) -> dict rgb, tof, visual, gt, K."""
 
-    def __init__(self, root: str, split: str, input_mode: str = "tof", split_file: str | None = None):
+    def __init__(self, root: str, split: str, input_mode: str = "tof", split_file: str | None = None,
+                 image_size: tuple[int, int] | None = None):
         if input_mode not in INPUT_MODES:
             raise DataError(f"input_mode: unknown {input_mode!r}; use one of {INPUT_MODES}")
         path = split_file or os.path.join(root, "split.json")
@@ -36,6 +38,7 @@ class LaserToFSource:
         if split not in splits:
             raise DataError(f"{path}: no split {split!r} (has {sorted(splits)})")
         self.root, self.input_mode, self.entries = root, input_mode, list(splits[split])
+        self.image_size = None if image_size is None else tuple(int(v) for v in image_size)
 
     def __len__(self) -> int:
         return len(self.entries)
@@ -43,8 +46,36 @@ class LaserToFSource:
     def load(self, i: int) -> dict:
         rec = read_entry(self.root, self.entries[i], self.input_mode)
         h, w = rec["gt"].shape
+        if self.image_size is not None and (h, w) != self.image_size:
+            raise DataError(f"{os.path.join(self.root, self.entries[i]['rgb_name'])}: {h}x{w} image, "
+                            f"the config expects {self.image_size[0]}x{self.image_size[1]}")
         rec["K"] = intrinsics_for_size(h, w)
         return rec
+
+
+def make_source(root: str, split: str, *, data_format: str = "laser_tof", input_mode: str = "tof",
+                split_file: str | None = None, image_size: tuple[int, int] | None = None,
+                nyu_samples: int = 500, seed: int = 0):
+    """The record source of one split: LASER-ToF layout, or NYUv2 .h5 files (`tofjax.data.nyu`).
+
+    image_size (H, W): LASER-ToF records must have it (one-line error otherwise); NYU frames are
+    centre-cropped to it (e.g. 224x304 for the model's multiple-of-16 sizes).
+    """
+    if data_format == "laser_tof":
+        return LaserToFSource(root, split, input_mode, split_file, image_size)
+    if data_format == "nyu":
+        from tofjax.data.nyu import CROP_H, CROP_W, NyuSource
+
+        if input_mode != "tof":
+            raise DataError(f"input_mode: NYUv2 has only the uniform samples ('tof'), not {input_mode!r}")
+        return NyuSource(root, split_file or os.path.join(root, "split.json"), split, nyu_samples, seed,
+                         image_size or (CROP_H, CROP_W))
+    raise DataError(f"data format: unknown {data_format!r}; use one of {DATA_FORMATS}")
+
+
+def num_samples(root: str, split: str, **source_kwargs) -> int:
+    """Number of records in a split (for epoch-based schedules)."""
+    return len(make_source(root, split, **source_kwargs))
 
 
 def keep_visual(tof: np.ndarray, visual: np.ndarray, fraction: float, rng: np.random.Generator):
@@ -130,14 +161,18 @@ def make_dataset(source, *, batch_size: int, num_points: int = 2000, seed: int =
 def make_loader(root: str, split: str, *, batch_size: int, num_points: int = 2000, seed: int = 0,
                 train: bool = False, input_mode: str = "tof", visual_keep_fraction: float = 1.0,
                 num_epochs: int | None = None, worker_count: int = 0, drop_remainder: bool | None = None,
-                split_file: str | None = None, **kwargs) -> grain.IterDataset:
-    """Batches of a LASER-ToF-layout dataset at `root` (split JSON root/split.json by default).
+                split_file: str | None = None, data_format: str = "laser_tof",
+                image_size: tuple[int, int] | None = None, nyu_samples: int = 500,
+                **kwargs) -> grain.IterDataset:
+    """Batches of a dataset at `root` (split JSON root/split.json by default): the LASER-ToF
+    layout, or NYUv2 with data_format="nyu" (see `make_source`).
 
     Yields dicts rgb (B,H,W,3), sparse_depth (B,H,W,1), points (B,N,8), point_mask (B,N) bool,
     gt (B,H,W,1), K (B,4), numpy float32. The iterator is checkpointable
     (`it.get_state()` / `it.set_state(state)`).
     """
-    src = LaserToFSource(root, split, input_mode, split_file)
+    src = make_source(root, split, data_format=data_format, input_mode=input_mode, split_file=split_file,
+                      image_size=image_size, nyu_samples=nyu_samples, seed=seed)
     return make_dataset(src, batch_size=batch_size, num_points=num_points, seed=seed, train=train,
                         visual_keep_fraction=visual_keep_fraction, num_epochs=num_epochs,
                         worker_count=worker_count, drop_remainder=drop_remainder, **kwargs)

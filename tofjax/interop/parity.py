@@ -131,6 +131,8 @@ def main(argv: list[str]) -> int:
         batch = io_to_batch(io)
         check_input_size(*batch["rgb"].shape[1:3])
         cfg = model_config()
+        if "knn_idx_1" in io:  # a reference run with another k: match it
+            cfg.knn_k = int(io["knn_idx_1"].shape[-1])
         variables = load_reference_variables(args.state_dict, cfg)
     except (OSError, ValueError, ImportError) as exc:
         print(f"tofjax parity: {exc}", file=sys.stderr)
