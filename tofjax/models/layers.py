@@ -142,7 +142,7 @@ class DepthwiseConv3x3(nn.Module):
 class ConvTransposeBNReLU(nn.Module):
     """ConvTranspose2d(k3, s2, p1, output_padding 1, no bias) BN ReLU: doubles H and W.
 
-    Keys "0" (param `kernel` (3, 3, Cin, Cout)) and "1" (BN).
+    Keys "0" (param `transposed_kernel` (3, 3, Cin, Cout)) and "1" (BN).
     """
     features: int
 
