@@ -60,3 +60,17 @@ def test_baselines_fill_holes():
     idw = baselines.run_baseline("idw", sparse)[0, ..., 0]
     np.testing.assert_allclose(idw[2, 2], 2.0, rtol=1e-5)  # equidistant -> mean
     assert idw[0, 0] == 1.0 and 1.0 < idw[0, 1] < 2.0
+
+
+def test_inverse_metrics_ignore_zero_predictions_like_the_reference():
+    gt = np.array([1.0, 2.0, 4.0, 5.0], np.float32).reshape(1, 1, 4, 1)
+    pred = np.array([1.0, 2.0, 4.0, 0.0], np.float32).reshape(1, 1, 4, 1)
+    m = {k: float(v[0]) for k, v in metrics.per_sample_metrics(pred, gt, 40.0).items()}
+    np.testing.assert_allclose(m["irmse"], np.sqrt(0.2**2 / 4), rtol=1e-5)  # 1/pred taken as 0
+    np.testing.assert_allclose(m["imae"], 0.2 / 4, rtol=1e-5)
+
+
+def test_empty_evaluation_is_nan_not_perfect():
+    acc = metrics.MetricAccumulator(max_depth=5.0)
+    res = acc.result()
+    assert res["num_samples"] == 0 and all(np.isnan(v) for v in res["metrics"].values())

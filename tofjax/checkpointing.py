@@ -23,6 +23,8 @@ ITEMS = ("state", "dataset", "config")
 # Config sections that fix the shapes or meaning of the saved arrays; a checkpoint written under
 # other values cannot be resumed or evaluated with this config.
 COMPAT_SECTIONS = ("model",)
+# Model fields that change how, not what, is computed: a run may resume with another value.
+NON_STRUCTURAL = {"model": {"knn_block_size"}}
 
 
 class CheckpointError(RuntimeError):
@@ -79,6 +81,8 @@ def check_compatible(saved: dict, config: ml_collections.ConfigDict, where: str)
     for section in COMPAT_SECTIONS:
         a, b = saved.get(section, {}), current.get(section, {})
         for key in sorted(set(a) | set(b)):
+            if key in NON_STRUCTURAL.get(section, ()):
+                continue
             if a.get(key) != b.get(key):
                 raise CheckpointError(
                     f"{where}: checkpoint was written with {section}.{key}={a.get(key)!r}, "

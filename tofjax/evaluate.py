@@ -88,12 +88,15 @@ class Evaluator:
         accs = {m: metrics.MetricAccumulator(self.max_depth) for m in methods}
         panels: dict[str, list] = {}
         n_dev = self.mesh.devices.size
+        full = 0  # the loader's batch size, taken from its first batch
         bar = tqdm(loader, desc=f"eval {split}/{protocol}", disable=not progress, leave=False)
         for i, batch in enumerate(bar):
             if 0 <= max_batches <= i:
                 break
             # Padding samples get gt = 0, so they have no valid pixels and drop out of every sum.
-            padded, mask = parallel.pad_batch(batch, n_dev)
+            # ... and a short last batch is padded to the full size: one compile per run.
+            full = full or len(batch["gt"])
+            padded, mask = parallel.pad_batch(batch, n_dev, size=full)
             padded["gt"] = np.where(mask[:, None, None, None], padded["gt"], 0.0).astype(np.float32)
             preds = {}
             for m in methods:

@@ -3,8 +3,8 @@
 Each metric is computed per sample over pixels with gt > VALID_EPS and then averaged over samples
 (`MetricAccumulator`). Depths in metres inside; RMSE and MAE are reported in millimetres like the
 paper, iRMSE / iMAE in 1/km (the KITTI convention), REL and the deltas are unitless.
-iRMSE / iMAE follow the reference (1/(pred + 1e-8)), so a prediction of exactly 0 on a valid
-pixel dominates them (an untrained network shows huge values there).
+iRMSE / iMAE follow the reference: 1/(pred + 1e-8), with the inverse of a prediction <= 1e-4 m
+taken as 0 (otherwise one zero pixel would dominate the whole table).
 The functions are jnp code and accept numpy arrays, so the model and the classical baselines are
 scored by exactly the same code.
 """
@@ -47,7 +47,9 @@ def per_sample_metrics(pred, gt, max_depth: float) -> dict[str, jax.Array]:
 
     g = jnp.where(mask, gt, 1.0)  # keeps divisions finite off the mask
     diff = pred - gt
-    inv_diff = 1.0 / (pred + _EPS) - 1.0 / (g + _EPS)
+    # As the reference: the inverse of a non-positive prediction counts as 0, not 1e8 per metre.
+    inv_pred = jnp.where(pred > VALID_EPS, 1.0 / (pred + _EPS), 0.0)
+    inv_diff = inv_pred - 1.0 / (g + _EPS)
     ratio = jnp.maximum(pred / g, g / (pred + _EPS))
     out = {
         "rmse": jnp.sqrt(mean(diff * diff)),
@@ -106,7 +108,12 @@ class MetricAccumulator:
 
     def result(self) -> dict:
         """{"metrics": {name: value in internal units}, "num_samples", "rel_by_range": [...]}."""
-        n = max(self.num_samples, 1)
+        if self.num_samples == 0:  # nothing scored: NaN, never a perfect 0 that wins "best"
+            nan = float("nan")
+            return {"metrics": {name: nan for name in METRIC_NAMES}, "num_samples": 0,
+                    "rel_by_range": [{"lo_m": k * self.bin_width, "hi_m": (k + 1) * self.bin_width,
+                                      "rel": None, "pixels": 0} for k in range(self.nbins)]}
+        n = self.num_samples
         rel_range = [
             {"lo_m": k * self.bin_width, "hi_m": (k + 1) * self.bin_width,
              "rel": float(self.range_sums[k] / self.range_counts[k]) if self.range_counts[k] else None,

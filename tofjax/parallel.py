@@ -42,13 +42,14 @@ def shard_batch(batch: dict, mesh) -> dict:
     return jax.device_put({k: np.asarray(v) for k, v in batch.items()}, batch_sharding(mesh))
 
 
-def pad_batch(batch: dict, multiple: int) -> tuple[dict, np.ndarray]:
-    """Pad a (possibly short, last) batch to a multiple of `multiple` samples by repeating sample 0.
+def pad_batch(batch: dict, multiple: int, size: int = 0) -> tuple[dict, np.ndarray]:
+    """Pad a (possibly short, last) batch to at least `size` samples, rounded up to a multiple of
+    `multiple`, by repeating sample 0 (a fixed size keeps a jitted step from recompiling).
 
     Returns (padded batch, (B_padded,) bool mask of the real samples) so metrics can skip padding.
     """
     b = len(next(iter(batch.values())))
-    target = -(-b // multiple) * multiple
+    target = -(-max(b, size) // multiple) * multiple
     mask = np.arange(target) < b
     if target == b:
         return batch, mask

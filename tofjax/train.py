@@ -267,7 +267,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
                 val_log.write_scalars(done, val_metrics)
             if done % ckpt_every == 0 or done == total or val_metrics is not None:
                 checkpointing.save(manager, done, state, data_it, config,
-                                   metrics={"rmse": val_metrics["rmse"]} if val_metrics else None)
+                                   metrics={"rmse": val_metrics["rmse"]}
+                                   if val_metrics and np.isfinite(val_metrics["rmse"]) else None)
     manager.wait_until_finished()
     manager.close()
     return state
@@ -278,4 +279,8 @@ def _protocol_of(config) -> str:
     if config.data.input_mode == "tof":
         return "tof"
     keep = float(config.data.visual_keep_fraction)
-    return {1.0: "tof_visual", 0.5: "slam50", 0.2: "slam20", 0.0: "slam0"}.get(keep, "tof_visual")
+    protocols = {1.0: "tof_visual", 0.5: "slam50", 0.2: "slam20", 0.0: "slam0"}
+    if keep not in protocols:
+        raise ValueError(f"config.data.visual_keep_fraction={keep}: validation needs one of the "
+                         f"protocol fractions {sorted(protocols)}")
+    return protocols[keep]

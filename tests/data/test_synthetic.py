@@ -76,3 +76,15 @@ def test_render_speed_640x480():
     t0 = time.perf_counter()
     render_frame(scene, pose, intrinsics_for_size(480, 640), 480, 640)
     assert time.perf_counter() - t0 < 3.0   # ~0.2 s measured; loose for a loaded machine
+
+
+@pytest.mark.parametrize("kind", SCENE_KINDS)
+def test_camera_never_enters_an_obstacle(kind):
+    """Long trajectories over several seeds: no camera position lies inside any box (the ray
+    caster ignores a box around the camera, which would make the frame see through it)."""
+    for seed in range(6):
+        scene = make_scene(kind, seed)
+        poses = camera_trajectory(scene, 400, seed)
+        pos = poses[:, None, :3, 3]
+        inside = np.all((pos > scene.box_min[None] + 1e-6) & (pos < scene.box_max[None] - 1e-6), axis=-1)
+        assert not inside.any(), (kind, seed, np.argwhere(inside)[:3])

@@ -61,6 +61,9 @@ def main(argv: list[str]) -> int:
         sparse = combine_tof_visual(sparse, read_depth_png(fv.visual))
     if sparse.shape != rgb.shape[:2]:
         raise UsageError(f"{fv.sparse}: size {sparse.shape[::-1]} differs from {fv.rgb} {rgb.shape[1::-1]}")
+    if rgb.shape[0] % 16 or rgb.shape[1] % 16:
+        raise UsageError(f"{fv.rgb}: {rgb.shape[1]}x{rgb.shape[0]} is not divisible by 16 "
+                         "(the model's requirement); crop or pad the images first")
     config, model, variables, step = load_checkpoint(fv.workdir, fv.checkpoint)
     sample = assemble_sample(rgb, sparse, np.zeros_like(sparse), K, config.data.num_points,
                              np.random.default_rng(fv.seed), max_depth=config.model.max_depth)

@@ -130,11 +130,13 @@ class _Boxes:
         self.rng = rng
         self.lo, self.hi, self.mat, self.tint = [], [], [], []
         self.path = None
+        self.closed = False   # whether the path is a loop
         self.clearance = 0.0
 
     def add(self, lo, hi, material: str, tint: float = 0.15, check_path: bool = False) -> bool:
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-        if check_path and self.path is not None and _near_path(lo, hi, self.path, self.clearance):
+        if check_path and self.path is not None and _near_path(lo, hi, self.path, self.closed,
+                                                               self.clearance):
             return False
         self.lo.append(lo)
         self.hi.append(hi)
@@ -158,10 +160,28 @@ class _Boxes:
                      np.array(self.tint, np.float32), np.asarray(self.path, float), closed, sky)
 
 
-def _near_path(lo, hi, path, clearance) -> bool:
-    """Whether the box (grown by clearance) overlaps the path polyline in the xy plane."""
-    seg = np.linspace(0.0, 1.0, 20)[:, None]
-    pts = np.concatenate([path[i] + seg * (path[i + 1] - path[i]) for i in range(len(path) - 1)])
+def smooth_path(path: np.ndarray, closed: bool) -> np.ndarray:
+    """Chaikin corner cutting: rounds the waypoint polyline into the curve the camera follows."""
+    p = np.asarray(path, float)
+    for _ in range(4):
+        q = p if not closed else np.concatenate([p, p[1:2]])
+        a, b = q[:-1], q[1:]
+        mid = np.stack([0.75 * a + 0.25 * b, 0.25 * a + 0.75 * b], axis=1).reshape(-1, 3)
+        p = mid if closed else np.concatenate([p[:1], mid, p[-1:]])
+    return p
+
+
+def _near_path(lo, hi, path, closed, clearance) -> bool:
+    """Whether the box (grown by clearance) overlaps, in the xy plane, the smoothed curve the
+    camera actually follows (corner cutting moves it off the waypoint polyline), sampled at a
+    quarter of the clearance so that no thin pole slips between two samples."""
+    curve = smooth_path(path, closed)
+    step = max(clearance / 4.0, 0.02)
+    pts = [curve[-1:]]
+    for a, b in zip(curve[:-1], curve[1:]):
+        n = int(np.ceil(np.linalg.norm(b - a) / step)) + 1
+        pts.append(a + np.linspace(0.0, 1.0, n, endpoint=False)[:, None] * (b - a))
+    pts = np.concatenate(pts)
     inside = np.all((pts[:, :2] > lo[:2] - clearance) & (pts[:, :2] < hi[:2] + clearance), axis=1)
     return bool(inside.any())
 
@@ -281,7 +301,7 @@ def _courtyard(rng) -> _Boxes:
                 xx = (-0.05, 0) if side == 2 else (lx, lx + 0.05)
                 bx.add((xx[0], wy, wz), (xx[1], wy + 1.2, wz + 1.5), "glass")
     bx.path = np.array([[4, 4, 1.3], [lx - 5, 5, 1.3], [lx - 6, ly - 5, 1.3], [5, ly - 6, 1.3], [4, 4, 1.3]])
-    bx.clearance = 1.0
+    bx.closed, bx.clearance = True, 1.0
     for _ in range(int(rng.integers(4, 10))):   # lamp posts and benches
         x, y = rng.uniform(1, lx - 1), rng.uniform(1, ly - 1)
         bx.add((x - 0.08, y - 0.08, 0), (x + 0.08, y + 0.08, 4.0), "black_rubber", check_path=True)
@@ -297,4 +317,5 @@ def make_scene(kind: str, seed: int) -> Scene:
     if kind not in _BUILDERS:
         raise ValueError(f"make_scene: unknown scene kind {kind!r}; expected one of {SCENE_KINDS}")
     rng = np.random.default_rng([int(seed), SCENE_KINDS.index(kind)])
-    return _BUILDERS[kind](rng).build(kind, int(seed), closed=kind == "courtyard", sky=kind == "courtyard")
+    boxes = _BUILDERS[kind](rng)
+    return boxes.build(kind, int(seed), closed=boxes.closed, sky=kind == "courtyard")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tofjax.data.scenes import (MATERIAL_ALBEDO, MATERIAL_NAMES, MATERIAL_IR, MATERIAL_SPECULAR,
+from tofjax.data.scenes import (smooth_path, MATERIAL_ALBEDO, MATERIAL_NAMES, MATERIAL_IR, MATERIAL_SPECULAR,
                                 MATERIAL_TEX_SCALE, MATERIAL_TEXTURE, SCENE_KINDS, Scene, make_scene)
 
 __all__ = ["SCENE_KINDS", "Scene", "make_scene", "camera_trajectory", "render_frame",
@@ -57,17 +57,6 @@ def look_pose(position, yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np
     return pose
 
 
-def _smooth_path(path: np.ndarray, closed: bool) -> np.ndarray:
-    """Chaikin corner cutting: rounds the waypoint polyline into a smooth curve."""
-    p = np.asarray(path, float)
-    for _ in range(4):
-        q = p if not closed else np.concatenate([p, p[1:2]])
-        a, b = q[:-1], q[1:]
-        mid = np.stack([0.75 * a + 0.25 * b, 0.25 * a + 0.75 * b], axis=1).reshape(-1, 3)
-        p = mid if closed else np.concatenate([p[:1], mid, p[-1:]])
-    return p
-
-
 def camera_trajectory(scene: Scene, num_frames: int, seed: int, step: float = 0.25) -> np.ndarray:
     """(F,4,4) float64 smooth camera-to-world poses along the scene's free-space path.
 
@@ -75,7 +64,7 @@ def camera_trajectory(scene: Scene, num_frames: int, seed: int, step: float = 0.
     path with a slow yaw sway (+-12 deg), small pitch and roll, and a little height bob.
     """
     rng = np.random.default_rng([int(seed), 7919])
-    curve = _smooth_path(scene.path, scene.closed)
+    curve = smooth_path(scene.path, scene.closed)
     seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
     arc = np.concatenate([[0.0], np.cumsum(seg)])
     total = arc[-1]
