@@ -30,6 +30,11 @@ PROTOCOLS = {
 }
 
 
+# The evaluation inputs (point subsample, kept SLAM points) are drawn with this fixed seed, not the
+# training seed, so that models trained with different seeds are scored on the same inputs.
+EVAL_SEED = 0
+
+
 def default_loader_fn() -> Callable:
     from tofjax.data.pipeline import make_loader
 
@@ -46,7 +51,7 @@ def make_eval_loader(config, split: str, protocol: str, loader_fn: Callable | No
     input_mode, keep = PROTOCOLS[protocol]
     loader_fn = loader_fn or default_loader_fn()
     return loader_fn(config.data.root, split, batch_size=batch_size or config.eval_batch_size,
-                     num_points=config.data.num_points, seed=config.seed, train=False,
+                     num_points=config.data.num_points, seed=EVAL_SEED, train=False,
                      input_mode=input_mode, visual_keep_fraction=keep, num_epochs=1,
                      worker_count=config.data.worker_count, drop_remainder=False,
                      **data_source_kwargs(config))

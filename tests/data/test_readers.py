@@ -155,3 +155,22 @@ def test_loader_checks_the_configured_image_size(tiny_dataset):
     with pytest.raises(Exception) as exc:
         next(it)
     assert "the config expects 64x96" in str(exc.value) or "64x96" in repr(exc.value.__cause__)
+
+
+def test_loader_uses_the_dataset_intrinsics(tiny_dataset, tmp_path):
+    import shutil
+
+    b = next(iter(make_loader(tiny_dataset, "test", batch_size=1, num_points=16)))
+    written = json.load(open(os.path.join(tiny_dataset, "intrinsics.json")))
+    np.testing.assert_allclose(b["K"][0], [written[k] for k in ("fx", "fy", "cx", "cy")], rtol=1e-6)
+    other = tmp_path / "other"
+    shutil.copytree(tiny_dataset, other)
+    (other / "intrinsics.json").write_text(json.dumps(dict(written, fx=100.0, cx=30.0)))
+    b2 = next(iter(make_loader(str(other), "test", batch_size=1, num_points=16)))
+    assert b2["K"][0, 0] == 100.0 and b2["K"][0, 2] == 30.0
+    # Back-projection follows: x = (u - cx) z / fx.
+    p, m = b2["points"][0], b2["point_mask"][0]
+    u, z = p[m, 1] + 320.0, p[m, 4]
+    np.testing.assert_allclose(p[m, 2], (u - 30.0) * z / 100.0, rtol=1e-4, atol=1e-5)
+    (other / "intrinsics.json").write_text("{}")
+    one_line_error(lambda: make_loader(str(other), "test", batch_size=1), "intrinsics.json")

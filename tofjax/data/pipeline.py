@@ -11,6 +11,7 @@ processes, so the same seed gives the same batches bit for bit with 0, 1 or 2 wo
 
 from __future__ import annotations
 
+import json
 import os
 
 import grain
@@ -26,8 +27,25 @@ INPUT_MODES = ("tof", "tof_visual")
 DATA_FORMATS = ("laser_tof", "nyu")
 
 
+def read_dataset_intrinsics(root: str):
+    """(K (4,) fx, fy, cx, cy, (height, width)) from <root>/intrinsics.json, or None if absent."""
+    path = os.path.join(root, "intrinsics.json")
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path, encoding="utf-8") as f:
+            d = json.load(f)
+        return np.array([d["fx"], d["fy"], d["cx"], d["cy"]], np.float64), (int(d["height"]), int(d["width"]))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise DataError(f"{path}: need fx, fy, cx, cy, height, width ({type(e).__name__}: {e})") from None
+
+
 class LaserToFSource:
-    """Records of a LASER-ToF-layout split; load(i) -> dict rgb, tof, visual, gt, K."""
+    """Records of a LASER-ToF-layout split; load(i) -> dict rgb, tof, visual, gt, K.
+
+    K comes from <root>/intrinsics.json when present (scaled if a record has another size),
+    else the LASER-ToF intrinsics scaled from 640x480.
+    """
 
     def __init__(self, root: str, split: str, input_mode: str = "tof", split_file: str | None = None,
                  image_size: tuple[int, int] | None = None):
@@ -39,6 +57,7 @@ class LaserToFSource:
             raise DataError(f"{path}: no split {split!r} (has {sorted(splits)})")
         self.root, self.input_mode, self.entries = root, input_mode, list(splits[split])
         self.image_size = None if image_size is None else tuple(int(v) for v in image_size)
+        self.intrinsics = read_dataset_intrinsics(root)
 
     def __len__(self) -> int:
         return len(self.entries)
@@ -49,7 +68,11 @@ class LaserToFSource:
         if self.image_size is not None and (h, w) != self.image_size:
             raise DataError(f"{os.path.join(self.root, self.entries[i]['rgb_name'])}: {h}x{w} image, "
                             f"the config expects {self.image_size[0]}x{self.image_size[1]}")
-        rec["K"] = intrinsics_for_size(h, w)
+        if self.intrinsics is None:
+            rec["K"] = intrinsics_for_size(h, w)
+        else:
+            K, (kh, kw) = self.intrinsics
+            rec["K"] = K * np.array([w / kw, h / kh, w / kw, h / kh])
         return rec
 
 
