@@ -57,6 +57,10 @@ def test_nonfinite_step_is_skipped_or_stops(tmp_path):
                                     tiny_config(), TinyNet(), 2)
     same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), state.params, init.params)
     assert all(jax.tree.leaves(same)) and int(state.step) == 2
+    same_opt = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), state.opt_state, init.opt_state)
+    assert all(jax.tree.leaves(same_opt))  # moments and counts untouched by the skipped steps
+    lr0 = float(train.learning_rate_fn(tiny_config(), 2)(0))
+    assert [r["lr"] for r in rows] == pytest.approx([lr0, lr0])  # the rate applied, not step's
     with pytest.raises(train.NonFiniteError, match="step 1: non-finite"):
         _train(tmp_path / "stop", 2, records=records, on_nonfinite="stop")
 
@@ -97,3 +101,16 @@ def test_configs_load_and_match_the_paper(name, arg):
         from tofjax.models.toformer import ABLATION_ROWS
 
         assert all(c.model[k] == v for k, v in ABLATION_ROWS[arg].items())
+
+
+def test_resumed_log_drops_rows_after_the_checkpoint(tmp_path):
+    from tofjax.logging_utils import MetricWriter
+
+    with MetricWriter(str(tmp_path), "train", tensorboard=False) as w:
+        for step in range(1, 6):
+            w.write_scalars(step, {"loss": float(step)})
+    # The process died after logging step 5; the last checkpoint was step 3.
+    with MetricWriter(str(tmp_path), "train", tensorboard=False, resume_step=3) as w:
+        w.write_scalars(4, {"loss": 40.0})
+    rows = read_jsonl(os.path.join(tmp_path, "train.jsonl"))
+    assert [(r["step"], r["loss"]) for r in rows] == [(1, 1.0), (2, 2.0), (3, 3.0), (4, 40.0)]

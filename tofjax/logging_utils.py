@@ -15,9 +15,17 @@ class MetricWriter:
     are written as null so that the file stays valid JSON.
     """
 
-    def __init__(self, workdir: str, name: str = "train", tensorboard: bool = True):
+    def __init__(self, workdir: str, name: str = "train", tensorboard: bool = True,
+                 resume_step: int | None = None):
         os.makedirs(workdir, exist_ok=True)
         self.path = os.path.join(workdir, f"{name}.jsonl")
+        if resume_step is not None and os.path.exists(self.path):
+            # A run resumed from step S repeats the steps after S: drop their old rows.
+            kept = [r for r in read_jsonl(self.path) if r["step"] <= resume_step]
+            tmp = self.path + ".tmp"
+            with open(tmp, "w", encoding="utf-8") as f:
+                f.writelines(json.dumps(r) + "\n" for r in kept)
+            os.replace(tmp, self.path)
         self._file = open(self.path, "a", encoding="utf-8")
         self._tb = None
         if tensorboard:

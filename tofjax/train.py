@@ -128,8 +128,16 @@ def train_step(state: TrainState, batch: dict, scale_weights: jax.Array, dropout
     kept = jax.tree.map(lambda new, old: jnp.where(finite, new, old), updated, state)
     kept = kept.replace(step=state.step + 1)
     out = {"loss": loss, "l1": aux["l1_pred"], "l2": aux["l2_pred"], "grad_norm": optax.tree.norm(grads),
-           "lr": lr_fn(state.step), "finite": finite}
+           "lr": lr_fn(_schedule_count(state.opt_state)), "finite": finite}
     return kept, out
+
+
+def _schedule_count(opt_state) -> jax.Array:
+    """The optimiser's own step count: skipped (non-finite) steps do not advance it, so the
+    learning rate actually applied can lag `state.step`; the log shows the applied one."""
+    states = [s for s in jax.tree.leaves(opt_state, is_leaf=lambda x: isinstance(x, optax.ScaleByScheduleState))
+              if isinstance(s, optax.ScaleByScheduleState)]
+    return states[0].count if states else jnp.zeros((), jnp.int32)
 
 
 def eval_step(variables: dict, batch: dict, *, model, max_depth: float) -> dict:
@@ -237,7 +245,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
     ckpt_every = config.checkpoint_every_steps if config.checkpoint_every_steps > 0 else spe
     sched = [tuple(r) for r in config.loss.scale_weights]
     skipped = 0
-    with MetricWriter(workdir, "train") as train_log, MetricWriter(workdir, "val") as val_log:
+    with MetricWriter(workdir, "train", resume_step=start) as train_log, \
+            MetricWriter(workdir, "val", resume_step=start) as val_log:
         bar = tqdm(range(start, total), initial=start, total=total, desc="train", disable=not progress)
         for step in bar:
             epoch = step // spe
