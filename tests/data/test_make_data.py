@@ -62,10 +62,6 @@ def test_show_sample(tiny_dataset, tmp_path):
 
 
 def test_reconstruction_gt_source(tmp_path):
-    import pytest
-    gt_mod = pytest.importorskip("tofjax.groundtruth")
-    if not hasattr(gt_mod, "simulated_gt"):
-        pytest.skip("tofjax.groundtruth.simulated_gt not available yet")
     out = tmp_path / "rec"
     assert cli(["make-data", "--out", str(out), "--seed", "1", "--sequences", "2", "--frames", "2",
                 "--height", "48", "--width", "64", "--gt-source", "reconstruction", "--quiet"]) == 0

@@ -174,3 +174,11 @@ def test_loader_uses_the_dataset_intrinsics(tiny_dataset, tmp_path):
     np.testing.assert_allclose(p[m, 2], (u - 30.0) * z / 100.0, rtol=1e-4, atol=1e-5)
     (other / "intrinsics.json").write_text("{}")
     one_line_error(lambda: make_loader(str(other), "test", batch_size=1), "intrinsics.json")
+
+
+def test_more_bad_inputs(tmp_path, tiny_dataset):
+    (tmp_path / "list.json").write_text(json.dumps([{"filename": "a.h5"}]))
+    one_line_error(lambda: NyuSource(str(tmp_path), str(tmp_path / "list.json"), "train"),
+                   "list.json", "JSON object")
+    one_line_error(lambda: make_loader(tiny_dataset, "test", batch_size=1, input_mode="tof_visual",
+                                       visual_keep_fraction=-0.25), "visual_keep_fraction")

@@ -28,7 +28,9 @@ def load_nyu_split(path: str) -> dict:
             split = json.load(f)
     except (OSError, json.JSONDecodeError) as e:
         raise DataError(f"{path}: cannot read split JSON ({type(e).__name__})") from None
-    if not isinstance(split, dict) or set(split) - set(SPLIT_KEYS):
+    if not isinstance(split, dict):
+        raise DataError(f"{path}: the split must be a JSON object with keys {list(SPLIT_KEYS)}")
+    if set(split) - set(SPLIT_KEYS):
         raise DataError(f"{path}: unknown split keys {sorted(set(split) - set(SPLIT_KEYS))}; "
                         f"allowed {list(SPLIT_KEYS)}")
     out = {}

@@ -118,6 +118,8 @@ class ProcessRecord:
     def __init__(self, source, *, num_points: int, seed: int, train: bool, visual_keep_fraction: float,
                  augment_cfg: AugmentConfig | None, records: np.ndarray):
         self.source, self.num_points, self.seed, self.train = source, num_points, int(seed), train
+        if not 0.0 <= float(visual_keep_fraction) <= 1.0:
+            raise DataError(f"visual_keep_fraction: must be in [0, 1], got {visual_keep_fraction}")
         self.visual_keep_fraction = float(visual_keep_fraction)
         self.augment_cfg = augment_cfg or AugmentConfig()
         self.records = np.asarray(records, np.int64)   # this shard's record indices
