@@ -34,3 +34,14 @@ def shared_dir() -> Path:
     if not SHARED.is_dir():
         pytest.fail(f"{SHARED} is missing: the tests need the read-only shared/ folder beside the repo")
     return SHARED
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory) -> str:
+    """4 sequences x 3 frames at 48x64 in the LASER-ToF layout, written by `tofjax make-data`."""
+    from tofjax.data import make_data
+
+    out = tmp_path_factory.mktemp("ds") / "tiny"
+    assert make_data.main(["--out", str(out), "--seed", "3", "--sequences", "4", "--frames", "3",
+                           "--height", "48", "--width", "64", "--quiet"]) == 0
+    return str(out)

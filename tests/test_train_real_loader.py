@@ -3,34 +3,26 @@ state in the checkpoint), with the stand-in network to keep it fast."""
 
 import os
 
-import pytest
-
 from standin import TinyNet, tiny_config
 from tofjax import train
-from tofjax.data import make_data
 from tofjax.logging_utils import read_jsonl
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("real_loader") / "ds"
-    assert make_data.main(["--out", str(out), "--seed", "5", "--sequences", "4", "--frames", "4",
-                           "--height", "32", "--width", "48", "--quiet"]) == 0
-    return str(out)
-
-
 def _train(workdir, steps, root):
-    cfg = tiny_config(num_train_steps=steps, **{"data.root": root, "data.height": 32,
-                                                  "data.width": 48, "data.num_points": 16,
+    cfg = tiny_config(num_train_steps=steps, **{"data.root": root, "data.height": 48,
+                                                  "data.width": 64, "data.num_points": 16,
                                                   "batch_size": 2, "steps_per_epoch": -1,
                                                   "checkpoint_every_steps": 1})
     train.train_and_evaluate(cfg, str(workdir), model=TinyNet(), progress=False)
     return {r["step"]: r["loss"] for r in read_jsonl(os.path.join(workdir, "train.jsonl"))}
 
 
-def test_resume_with_the_real_loader_is_exact(dataset, tmp_path):
+def test_resume_with_the_real_loader_is_exact(tiny_dataset, tmp_path):
+    dataset = tiny_dataset
     steps_per_epoch = train.resolve_steps_per_epoch(tiny_config(**{"data.root": dataset,
-                                                                   "steps_per_epoch": -1}))
+                                                                   "steps_per_epoch": -1,
+                                                                   "batch_size": 2}))
+    assert steps_per_epoch >= 2
     total = 2 * steps_per_epoch + 1          # crosses two epoch boundaries (new shuffles)
     half = steps_per_epoch + 1               # stop mid-epoch
     straight = _train(tmp_path / "straight", total, dataset)
