@@ -42,19 +42,13 @@ def _sizes(text: str) -> list[tuple[int, int]]:
     return out
 
 
-def bench_size(model, variables, config, h: int, w: int, n: int, repeats: int) -> dict:
+def bench_size(model, variables, h: int, w: int, n: int, repeats: int) -> dict:
     import jax
     import numpy as np
 
-    from tofjax.train import dummy_batch
+    from tofjax.models.toformer import example_batch
 
-    c = config.copy_and_resolve_references()
-    c.data.height, c.data.width, c.data.num_points = h, w, n
-    batch = dummy_batch(c, 1)
-    rng = np.random.default_rng(0)
-    batch["sparse_depth"] = np.where(rng.random((1, h, w, 1)) < 0.05, rng.uniform(0.5, 3, (1, h, w, 1)), 0).astype(np.float32)
-    batch["rgb"] = rng.random((1, h, w, 3)).astype(np.float32)
-    batch["points"] = np.concatenate([rng.uniform(-200, 200, (1, n, 2)), rng.normal(size=(1, n, 6))], -1).astype(np.float32)
+    batch = example_batch(1, h, w, n)
     fwd = jax.jit(lambda v, b: model.apply(v, b, train=False)["pred"])
     t0 = time.perf_counter()
     compiled = fwd.lower(variables, batch).compile()
@@ -101,7 +95,7 @@ def main(argv: list[str]) -> int:
     c0.data.height, c0.data.width, c0.data.num_points = h0, w0, fv.points
     variables = jax.jit(lambda k: model.init({"params": k}, train.dummy_batch(c0, 1), train=False))(jax.random.PRNGKey(0))
     n_params = sum(x.size for x in jax.tree.leaves(variables["params"]))
-    rows = [bench_size(model, variables, config, h, w, fv.points, fv.repeats) for h, w in sizes]
+    rows = [bench_size(model, variables, h, w, fv.points, fv.repeats) for h, w in sizes]
     result = {"parameters": int(n_params), "device": str(jax.devices()[0].device_kind),
               "backend": jax.default_backend(), "paper": {"parameters": 7610537, "gflops_480x640": 507.49},
               "sizes": rows}
