@@ -14,7 +14,9 @@ def _train(workdir, steps, root):
                                                   "batch_size": 2, "steps_per_epoch": -1,
                                                   "checkpoint_every_steps": 1})
     train.train_and_evaluate(cfg, str(workdir), model=TinyNet(), progress=False)
-    return {r["step"]: r["loss"] for r in read_jsonl(os.path.join(workdir, "train.jsonl"))}
+    rows = read_jsonl(os.path.join(workdir, "train.jsonl"))
+    assert [r["step"] for r in rows] == list(range(1, steps + 1))  # one row per step, no repeats
+    return {r["step"]: r["loss"] for r in rows}
 
 
 def test_resume_with_the_real_loader_is_exact(tiny_dataset, tmp_path):

@@ -53,16 +53,10 @@ def build_model(config: ml_collections.ConfigDict):
 
 
 def dummy_batch(config: ml_collections.ConfigDict, batch_size: int = 1) -> dict[str, np.ndarray]:
-    """A zero batch of the configured shapes (CONTRACTS.md), for init and shape checks."""
-    b, h, w, n = batch_size, config.data.height, config.data.width, config.data.num_points
-    return {
-        "rgb": np.zeros((b, h, w, 3), np.float32),
-        "sparse_depth": np.zeros((b, h, w, 1), np.float32),
-        "points": np.zeros((b, n, 8), np.float32),
-        "point_mask": np.ones((b, n), bool),
-        "gt": np.zeros((b, h, w, 1), np.float32),
-        "K": np.tile(np.array([[w, w, w / 2, h / 2]], np.float32), (b, 1)),
-    }
+    """A well-formed batch of the configured shapes (CONTRACTS.md), for init and shape checks."""
+    from tofjax.models.toformer import example_batch
+
+    return example_batch(batch_size, config.data.height, config.data.width, config.data.num_points)
 
 
 def learning_rate_fn(config: ml_collections.ConfigDict, steps_per_epoch: int) -> Callable:

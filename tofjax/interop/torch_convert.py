@@ -21,7 +21,6 @@ import re
 from typing import Mapping
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 # Keys of the reference state dict that its forward pass never uses.
@@ -107,11 +106,9 @@ def _set(tree: dict, path: tuple[str, ...], value) -> None:
 
 def variable_shapes(cfg) -> dict:
     """Shapes of the Flax variables of `ToFormer(cfg)` (no compute: jax.eval_shape)."""
-    from tofjax.models.toformer import ToFormer
+    from tofjax.models.toformer import ToFormer, example_batch
 
-    n = max(cfg.knn_k, 32)
-    batch = {"rgb": jnp.zeros((1, 32, 32, 3)), "sparse_depth": jnp.zeros((1, 32, 32, 1)),
-             "points": jnp.zeros((1, n, 8)), "point_mask": jnp.ones((1, n), bool)}
+    batch = example_batch(1, 32, 32, max(cfg.knn_k, 32))
     return jax.eval_shape(lambda: ToFormer(cfg).init(jax.random.key(0), batch))
 
 
