@@ -65,14 +65,34 @@ def test_nonfinite_step_is_skipped_or_stops(tmp_path):
         _train(tmp_path / "stop", 2, records=records, on_nonfinite="stop")
 
 
-def test_learning_rate_schedule():
+def test_learning_rate_schedule_is_the_references():
+    # torch reference, S = 4 warm-up batches: lr * cnt / (S + 1) for cnt = 1..4, then MultiStepLR
+    # keeps the last warm-up value lr * 4 / 5 and halves it after epochs 2 and 3.
     cfg = tiny_config()
     cfg.optim.learning_rate, cfg.optim.warmup_epochs, cfg.optim.decay_epochs = 1.0, 1.0, (2, 3)
+    assert cfg.optim.schedule == "reference"
+    lr = train.learning_rate_fn(cfg, steps_per_epoch=4)
+    got = [float(lr(s)) for s in range(14)]
+    np.testing.assert_allclose(got[:6], [0.2, 0.4, 0.6, 0.8, 0.8, 0.8], rtol=1e-6)
+    np.testing.assert_allclose(got[7:9], [0.8, 0.4], rtol=1e-6)  # halved from epoch 3 (step 8)
+    np.testing.assert_allclose(got[12:], [0.2, 0.2], rtol=1e-6)
+    # The fixture's first step: lr 1.5e-4 / (100 + 1).
+    cfg.optim.learning_rate = 1.5e-4
+    assert float(train.learning_rate_fn(cfg, 100)(0)) == pytest.approx(1.4851485e-6, rel=1e-6)
+
+
+def test_learning_rate_schedule_linear_warmup():
+    cfg = tiny_config()
+    cfg.optim.learning_rate, cfg.optim.warmup_epochs, cfg.optim.decay_epochs = 1.0, 1.0, (2, 3)
+    cfg.optim.schedule = "linear_warmup"
     lr = train.learning_rate_fn(cfg, steps_per_epoch=4)
     got = [float(lr(s)) for s in range(14)]
     np.testing.assert_allclose(got[:5], [0.25, 0.5, 0.75, 1.0, 1.0])
-    np.testing.assert_allclose(got[7:9], [1.0, 0.5])  # halved from epoch 3 (step 8)
+    np.testing.assert_allclose(got[7:9], [1.0, 0.5])
     np.testing.assert_allclose(got[12:], [0.25, 0.25])
+    cfg.optim.schedule = "cosine"
+    with pytest.raises(ValueError, match="optim.schedule"):
+        train.learning_rate_fn(cfg, 4)
 
 
 def test_four_fake_devices_match_one(tmp_path):

@@ -60,18 +60,27 @@ def dummy_batch(config: ml_collections.ConfigDict, batch_size: int = 1) -> dict[
 
 
 def learning_rate_fn(config: ml_collections.ConfigDict, steps_per_epoch: int) -> Callable:
-    """lr(step): linear warm-up to lr over `warmup_epochs`, then x decay_factor after each decay epoch.
+    """lr(step) for the 0-based optimiser step: warm-up over `warmup_epochs`, then x decay_factor
+    after each of `decay_epochs` (1-based paper epochs: "x0.5 at 28" acts from epoch 29 on).
 
-    decay_epochs are 1-based paper epochs: "x0.5 at 28" means from the first step of epoch 29.
+    optim.schedule "reference" (the default; what the paper trained with, main.py + MultiStepLR
+    of the torch reference): with S warm-up steps, step s < S uses lr * (s + 1) / (S + 1); after
+    warm-up the rate stays at the last warm-up value lr * S / (S + 1) (MultiStepLR scales the
+    rate it finds), halved at each decay epoch. "linear_warmup": lr * (s + 1) / S up to the full
+    lr, then the same decays of lr.
     """
     o = config.optim
+    style = o.get("schedule", "reference")
+    if style not in ("reference", "linear_warmup"):
+        raise ValueError(f"config.optim.schedule={style!r}: use 'reference' or 'linear_warmup'")
     warmup = max(int(round(o.warmup_epochs * steps_per_epoch)), 1)
+    ramp_end = warmup + 1 if style == "reference" else warmup
     # numpy, not jnp: this closure outlives any trace it is first built in (eval_shape).
     boundaries = np.asarray([int(e) * steps_per_epoch for e in o.decay_epochs] or [2**31 - 1])
 
     def schedule(step):
         s = jnp.asarray(step, jnp.float32)
-        ramp = jnp.minimum(1.0, (s + 1.0) / warmup)  # step 0 already moves (lr/warmup, not 0)
+        ramp = jnp.minimum(s + 1.0, float(warmup)) / ramp_end  # step 0 already moves
         passed = jnp.sum(s >= boundaries).astype(jnp.float32)
         return o.learning_rate * ramp * o.decay_factor**passed
 
@@ -83,10 +92,22 @@ def create_train_state(rng: jax.Array, config: ml_collections.ConfigDict, model,
     """Initialise model variables (jitted, on a dummy batch of the config's shapes) and AdamW."""
     init = jax.jit(functools.partial(model.init, train=False))
     variables = init({"params": rng}, dummy_batch(config, 1))
+    return train_state_from_variables(variables, config, model, steps_per_epoch)
+
+
+def make_optimizer(config: ml_collections.ConfigDict, steps_per_epoch: int) -> optax.GradientTransformation:
+    """AdamW as torch.optim.AdamW: decoupled decay lr * wd * p on every parameter (BN and
+    biases included), on the schedule of `learning_rate_fn`."""
     o = config.optim
-    tx = optax.adamw(learning_rate=learning_rate_fn(config, steps_per_epoch), b1=o.b1, b2=o.b2,
-                     eps=o.eps, weight_decay=o.weight_decay)
-    return TrainState.create(apply_fn=model.apply, params=variables["params"], tx=tx,
+    return optax.adamw(learning_rate=learning_rate_fn(config, steps_per_epoch), b1=o.b1, b2=o.b2,
+                       eps=o.eps, weight_decay=o.weight_decay)
+
+
+def train_state_from_variables(variables: dict, config, model, steps_per_epoch: int) -> TrainState:
+    """A fresh TrainState (step 0, new optimiser state) around given variables, e.g. converted
+    reference weights."""
+    return TrainState.create(apply_fn=model.apply, params=variables["params"],
+                             tx=make_optimizer(config, steps_per_epoch),
                              batch_stats=variables.get("batch_stats", {}))
 
 
@@ -98,29 +119,50 @@ def abstract_train_state(config, model, steps_per_epoch: int, mesh) -> TrainStat
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep), shapes)
 
 
-def train_step(state: TrainState, batch: dict, scale_weights: jax.Array, dropout_key: jax.Array,
-               *, model, loss_cfg, lr_fn: Callable) -> tuple[TrainState, dict]:
-    """One AdamW step on the global batch. Non-finite loss/gradients leave params and optimiser
-    state untouched (the step counter still advances, so the data and log stay aligned).
+def compute_gradients(params, batch_stats, batch: dict, scale_weights: jax.Array,
+                      dropout_key: jax.Array, *, model, loss_cfg, knn_override=None):
+    """Train-mode forward, multi-scale loss and its gradient.
 
-    scale_weights: (3,) multi-scale loss weights for this epoch; lr_fn only labels the log (the
-    optimiser holds its own copy of the schedule). Returns (state, scalar metrics).
+    knn_override: optional (idx1, idx2, idx3) neighbour indices fed to the 3D branch (parity
+    with the reference's own kNN). Returns (loss, aux, new batch_stats, grads).
     """
 
-    def loss_fn(params):
-        out, updates = model.apply({"params": params, "batch_stats": state.batch_stats}, batch,
-                                   train=True, mutable=["batch_stats"], rngs={"dropout": dropout_key})
+    extra = {} if knn_override is None else {"knn_override": knn_override}
+
+    def loss_fn(p):
+        out, updates = model.apply({"params": p, "batch_stats": batch_stats}, batch, train=True,
+                                   mutable=["batch_stats"], rngs={"dropout": dropout_key}, **extra)
         loss, aux = losses.multiscale_loss(out, batch["gt"], scale_weights, loss_cfg.max_depth,
                                            loss_cfg.l1_weight, loss_cfg.l2_weight)
         return loss, (aux, updates["batch_stats"])
 
-    (loss, (aux, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    (loss, (aux, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    return loss, aux, new_stats, grads
+
+
+def apply_update(state: TrainState, loss: jax.Array, grads, new_stats) -> tuple[TrainState, jax.Array]:
+    """AdamW step and BatchNorm statistics, unless the loss or a gradient is non-finite: then
+    params and optimiser state stay untouched (the step counter still advances, so the data
+    and log stay aligned). Returns (state, finite)."""
     finite = jnp.isfinite(loss) & jnp.all(jnp.asarray(
         [jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
     updated = state.apply_gradients(grads=grads, batch_stats=new_stats)
     # Select per leaf rather than lax.cond so both branches stay one fused program.
     kept = jax.tree.map(lambda new, old: jnp.where(finite, new, old), updated, state)
-    kept = kept.replace(step=state.step + 1)
+    return kept.replace(step=state.step + 1), finite
+
+
+def train_step(state: TrainState, batch: dict, scale_weights: jax.Array, dropout_key: jax.Array,
+               *, model, loss_cfg, lr_fn: Callable) -> tuple[TrainState, dict]:
+    """One AdamW step on the global batch (`compute_gradients` then `apply_update`).
+
+    scale_weights: (3,) multi-scale loss weights for this epoch; lr_fn only labels the log (the
+    optimiser holds its own copy of the schedule). Returns (state, scalar metrics).
+    """
+    loss, aux, new_stats, grads = compute_gradients(state.params, state.batch_stats, batch,
+                                                    scale_weights, dropout_key, model=model,
+                                                    loss_cfg=loss_cfg)
+    kept, finite = apply_update(state, loss, grads, new_stats)
     out = {"loss": loss, "l1": aux["l1_pred"], "l2": aux["l2_pred"], "grad_norm": optax.tree.norm(grads),
            "lr": lr_fn(_schedule_count(state.opt_state)), "finite": finite}
     return kept, out

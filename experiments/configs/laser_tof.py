@@ -41,6 +41,9 @@ def get_config() -> ml_collections.ConfigDict:
 
     # Optimiser: AdamW, linear warm-up over epoch 1, then x decay_factor at each decay epoch.
     c.optim = o = ml_collections.ConfigDict()
+    # "reference": warm-up lr * cnt / (S + 1), then lr * S / (S + 1) with the decays (the torch
+    # reference's main.py + MultiStepLR, what the paper trained with); "linear_warmup": up to lr.
+    o.schedule = "reference"
     o.learning_rate = 1.5e-4
     o.b1 = 0.9
     o.b2 = 0.999

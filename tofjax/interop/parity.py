@@ -1,10 +1,12 @@
 """`tofjax parity`: run converted reference weights on a reference forward pass and compare.
 
     tofjax parity --state-dict S.npz --io IO.npz [--reference-knn] [--atol A] [--rtol R]
+    tofjax parity --state-dict S.npz --io IO.npz --train-step TS.npz [--all-tensors]
 
 IO.npz is the fixture format of `shared/reference/fixtures/README.md` (NCHW float32): inputs
 rgb, dep, pc (B, 8, N); any of enc_0..enc_4, branch3d, pred_init, pred_2, pred_4, guide, conf,
-pred; optionally knn_idx_1..3 (B, N, k). One row per tensor present; exit status 1 when any fails.
+pred; optionally knn_idx_1..3 (B, N, k). One row per tensor present; exit status 1 when any fails. With --train-step, one training step
+is checked instead (see `tofjax.interop.train_parity`).
 
 Tolerances: a tensor passes when |ours - ref| <= atol * max(1, max|ref|) + rtol * |ref| everywhere
 (atol 1e-4 for intermediates, --pred-atol 1e-3 for pred, whose offsets and affinities the
@@ -118,11 +120,25 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--atol", type=float, default=1e-4, help="intermediates: tolerance x max(1, max|ref|)")
     p.add_argument("--rtol", type=float, default=0.0, help="extra tolerance relative to |ref|")
     p.add_argument("--pred-atol", type=float, default=1e-3, help="tolerance for pred")
+    p.add_argument("--train-step", default=None,
+                   help="check one training step against this reference fixture (.npz; its _fp64 "
+                        "twin beside it is read when present) instead of the forward pass")
+    p.add_argument("--all-tensors", action="store_true",
+                   help="--train-step: print every tensor's verdict, not only the failures")
     return p
 
 
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
+    if args.train_step is not None:
+        from tofjax.interop import train_parity
+
+        try:
+            ok = train_parity.run(args.state_dict, args.io, args.train_step, verbose=args.all_tensors)
+        except (OSError, ValueError, ImportError, FloatingPointError) as exc:
+            print(f"tofjax parity: {exc}", file=sys.stderr)
+            return 2
+        return 0 if ok else 1
     try:
         from tofjax.interop.torch_convert import load_reference_variables
         from tofjax.models.toformer import check_input_size, model_config

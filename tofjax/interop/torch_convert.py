@@ -90,6 +90,26 @@ def _to_flax_layout(leaf: str, value: np.ndarray, target_ndim: int) -> np.ndarra
     return value
 
 
+def to_torch_layout(leaf: str, value: np.ndarray) -> np.ndarray:
+    """Inverse of the flax layout change: a Flax leaf (or its gradient) in torch layout."""
+    if leaf == "transposed_kernel":
+        return value.transpose(2, 3, 0, 1)
+    if leaf == "kernel" and value.ndim == 4:
+        return value.transpose(3, 2, 0, 1)
+    if leaf == "kernel" and value.ndim == 3:  # depthwise (3, 3, C) -> (C, 1, 3, 3)
+        return value.transpose(2, 0, 1)[:, None]
+    if leaf == "kernel" and value.ndim == 2:
+        return value.T
+    return value
+
+
+def to_torch_names(tree: Mapping, collection: str = "params") -> dict[str, np.ndarray]:
+    """A Flax variable collection (params, their gradients, or batch_stats) -> {torch key:
+    numpy array in torch layout}."""
+    return {torch_key(collection, path): to_torch_layout(path[-1], np.asarray(value))
+            for path, value in _leaf_paths(tree)}
+
+
 def _leaf_paths(tree, prefix=()):
     for k, v in tree.items():
         if isinstance(v, Mapping):

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 
 from tofjax.models.layers import CoordAtt, batch_norm, conv
 from tofjax.ops import graph, knn as knn_ops, sampling, scatter
+from tofjax.ops.reduce import max_reduce
 
 DCN_GROUPS = 4
 
@@ -42,7 +43,7 @@ class EdgeConv(nn.Module):
         edges = graph.edge_features(f, idx)                       # (B, N, k, 2C)
         y = conv(self.features, 1, "0", use_bias=False)(edges)
         y = batch_norm(train, "1")(y, mask=mask[:, :, None, None])
-        return jnp.max(nn.leaky_relu(y, 0.2), axis=2)             # (B, N, C_out)
+        return max_reduce(nn.leaky_relu(y, 0.2), 2)               # (B, N, C_out)
 
 
 def _offset_mask_bias_init(groups: int, modulation: float):

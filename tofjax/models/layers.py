@@ -7,14 +7,49 @@ import jax
 import jax.numpy as jnp
 
 from tofjax.ops import image as image_ops
+from tofjax.ops import norm as norm_ops
 
 BN_EPS = 1e-5
 LN_EPS = 1e-6
 
 
-def batch_norm(train: bool, name: str) -> nn.BatchNorm:
-    """BatchNorm2d equivalent: eps 1e-5, torch momentum 0.1 (flax's decay 0.9)."""
-    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=BN_EPS, name=name)
+class BatchNorm(nn.Module):
+    """torch BatchNorm2d over the last axis (NHWC): batch statistics in training, running ones
+    in eval. Variables mirror flax's nn.BatchNorm (params scale, bias; batch_stats mean, var),
+    so converted weights and checkpoints are interchangeable with it.
+
+    Unlike flax, and like torch: the statistics are two-pass, and the running variance takes
+    the *unbiased* batch variance (x n / (n - 1)); new = momentum * old + (1 - momentum) * batch.
+    torch's `num_batches_tracked` only matters with momentum=None (a cumulative average), which
+    the reference never uses, so it is not kept.
+    """
+    use_running_average: bool
+    momentum: float = 0.9
+    epsilon: float = BN_EPS
+
+    @nn.compact
+    def __call__(self, x, mask=None):
+        """x (..., C); mask bool broadcastable to x.shape[:-1] + (1,) (training statistics only)."""
+        c = x.shape[-1]
+        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
+        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
+        scale = self.param("scale", nn.initializers.ones, (c,))
+        bias = self.param("bias", nn.initializers.zeros, (c,))
+        if self.use_running_average:
+            mean, var = ra_mean.value, ra_var.value
+        else:
+            mean, var, n = norm_ops.batch_moments(x, mask)
+            if not self.is_initializing():
+                ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
+                ra_var.value = (self.momentum * ra_var.value
+                                + (1 - self.momentum) * norm_ops.unbiased(var, n))
+        # flax's order of operations (parity of the eval forward pass was proven with it).
+        return (x - mean) * (jax.lax.rsqrt(var + self.epsilon) * scale) + bias
+
+
+def batch_norm(train: bool, name: str) -> BatchNorm:
+    """BatchNorm2d equivalent: eps 1e-5, torch momentum 0.1 (decay 0.9)."""
+    return BatchNorm(use_running_average=not train, name=name)
 
 
 def conv(features: int, kernel: int, name: str, stride: int = 1, padding: int | None = None,

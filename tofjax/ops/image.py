@@ -6,6 +6,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from tofjax.ops.reduce import max_reduce
+
 
 def depthwise_conv3x3(x: jax.Array, kernel: jax.Array, dilation: int = 1) -> jax.Array:
     """Depthwise 3x3 convolution, stride 1, zero padding `dilation` (same size output).
@@ -31,7 +33,9 @@ def depthwise_conv3x3(x: jax.Array, kernel: jax.Array, dilation: int = 1) -> jax
 
 
 def max_pool2x2(x: jax.Array) -> jax.Array:
-    """2x2 max pool, stride 2, floor: (B, H, W, C) -> (B, H//2, W//2, C)."""
+    """2x2 max pool, stride 2, floor: (B, H, W, C) -> (B, H//2, W//2, C).
+
+    Used on inputs only (no gradient flows), so the plain reduction is safe here."""
     b, h, w, c = x.shape
     x = x[:, : h // 2 * 2, : w // 2 * 2]
     return x.reshape(b, h // 2, 2, w // 2, 2, c).max(axis=(2, 4))
@@ -66,14 +70,16 @@ def resize_bilinear_align_corners(x: jax.Array, size: tuple[int, int]) -> jax.Ar
 
 
 def channel_pools(x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """CBAM channel-attention inputs: global average and max over H, W -> two (B, 1, 1, C)."""
-    return jnp.mean(x, axis=(1, 2), keepdims=True), jnp.max(x, axis=(1, 2), keepdims=True)
+    """CBAM channel-attention inputs: global average and max over H, W -> two (B, 1, 1, C).
+
+    The max is `ops.reduce.max_reduce`: its gradient is exact under jit (see there)."""
+    return jnp.mean(x, axis=(1, 2), keepdims=True), max_reduce(x, (1, 2), keepdims=True)
 
 
 def spatial_pools(x: jax.Array) -> jax.Array:
     """CBAM spatial-attention input: [mean over C, max over C] -> (B, H, W, 2)."""
     return jnp.concatenate([jnp.mean(x, axis=-1, keepdims=True),
-                            jnp.max(x, axis=-1, keepdims=True)], axis=-1)
+                            max_reduce(x, -1, keepdims=True)], axis=-1)
 
 
 def coordinate_pools(x: jax.Array) -> jax.Array:
