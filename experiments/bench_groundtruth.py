@@ -1,4 +1,4 @@
-"""Benchmark the GT pipeline: projection points/s, min-filter time, simulation, and the study table.
+"""Benchmark the GT pipeline: projection points/s, occlusion-filter times, simulation, study table.
 
     python experiments/bench_groundtruth.py [--points 2000000] [--quick]
 
@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from tofjax.groundtruth import min_filter_occlusion, project_points, simulated_gt
+from tofjax.groundtruth import apply_occlusion_filter, project_points, simulated_gt
 from tofjax.groundtruth.study import static_vs_motion, study_table
 
 
@@ -79,9 +79,10 @@ def main() -> None:
           f"({t * 1e3:.0f} ms; {100 * same:.2f} % pixels equal to numpy)")
 
     depth = project_points(pts[: m // 20], pose, K, h, w)
-    for win in (3, 5):
-        t = _best(lambda: min_filter_occlusion(depth, window=win))
-        print(f"- min filter {win}x{win} at {h}x{w}: {t * 1e3:.1f} ms")
+    for name in ("tolerance", "min"):
+        for win in (3, 5, 7):
+            t = _best(lambda: apply_occlusion_filter(depth, name, window=win))
+            print(f"- occlusion filter {name!r} {win}x{win} at {h}x{w}: {t * 1e3:.1f} ms")
 
     from tofjax.data.synthetic import camera_trajectory, intrinsics_for_size, make_scene
 

@@ -24,6 +24,11 @@ def test_gt_from_ply_map(tmp_path):
     assert d0.shape == (18, 24)
     assert np.allclose(d0[d0 > 0], 3.0) and np.allclose(d1[d1 > 0], 2.0)
     assert (d0 > 0).mean() > 0.9
+    rc = main(["--map", str(tmp_path / "map.ply"), "--poses", str(tmp_path / "poses.txt"),
+               "--intrinsics", "20,20,11.5,8.5", "--height", "18", "--width", "24",
+               "--occlusion-filter", "min", "--out", str(tmp_path / "min")])
+    assert rc == 0    # one wall, nothing occluded: both filters give the same GT
+    np.testing.assert_array_equal(read_depth_png(tmp_path / "min" / "gt" / "000001.png"), d1)
 
 
 def test_gt_simulate(tmp_path):
@@ -64,6 +69,8 @@ def test_bad_inputs_give_one_line_errors(tmp_path, capsys):
         (["--simulate", "moon", "--out", str(tmp_path / "o")], "unknown scene kind"),
         (["--map", str(tmp_path / "ok.npy"), "--poses", str(tmp_path / "poses.npy"), "--window", "4"] + base,
          "window"),
+        (["--map", str(tmp_path / "ok.npy"), "--poses", str(tmp_path / "poses.npy"),
+          "--occlusion-filter", "median"] + base, "--occlusion-filter: unknown filter 'median'"),
     ]
     for argv, msg in cases:
         assert main(argv) == 2

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from tofjax.groundtruth import compare_depth, density, min_filter_occlusion, project_points
+from tofjax.groundtruth import (OCCLUSION_FILTERS, apply_occlusion_filter, compare_depth, density,
+                                min_filter_occlusion, project_points, windowed_min_filter)
 
 
 def _sparse_foreground_with_background(step=2):
@@ -64,6 +65,65 @@ def test_projected_cloud_with_hidden_background():
     assert (out[0, :] > 5).all()
 
 
+def _loop_min_reference(d, window, fill_empty):
+    """Eq. (1) pixel by pixel: min over the valid (finite, > 0) pixels of the clipped window."""
+    h, w = d.shape
+    r = window // 2
+    out = np.zeros((h, w), np.float32)
+    for i in range(h):
+        for j in range(w):
+            if not fill_empty and not (np.isfinite(d[i, j]) and d[i, j] > 0):
+                continue
+            vals = [d[a, b] for a in range(max(0, i - r), min(h, i + r + 1))
+                    for b in range(max(0, j - r), min(w, j + r + 1)) if np.isfinite(d[a, b]) and d[a, b] > 0]
+            if vals:
+                out[i, j] = min(vals)
+    return out
+
+
+@pytest.mark.parametrize("window", [1, 3, 5])
+@pytest.mark.parametrize("fill_empty", [False, True])
+def test_windowed_min_matches_a_loop_reference(window, fill_empty):
+    rng = np.random.default_rng(window)
+    d = rng.uniform(0.5, 30.0, (13, 17)).astype(np.float32)
+    d[rng.random(d.shape) < 0.4] = 0.0                 # holes, as in a projected map
+    d[0, 0], d[5, 7], d[12, 16], d[3, 3] = np.nan, np.inf, -1.0, 0.0   # other "no return" values
+    np.testing.assert_array_equal(windowed_min_filter(d, window=window, fill_empty=fill_empty),
+                                  _loop_min_reference(d, window, fill_empty))
+
+
+def test_windowed_min_zeros_never_win_and_stay_empty():
+    d = np.zeros((5, 5), np.float32)
+    d[2, 2], d[2, 3] = 5.0, 7.0
+    out = windowed_min_filter(d, window=3)
+    assert out[2, 2] == 5.0 and out[2, 3] == 5.0     # the nearer neighbour wins, the zeros do not
+    assert (out > 0).sum() == 2                        # no return created where the map had none
+    filled = windowed_min_filter(d, window=3, fill_empty=True)
+    assert (filled[1:4, 1:4] == 5.0).all() and (filled[1:4, 4] == 7.0).all() and filled[0, 0] == 0.0
+
+
+def test_windowed_min_paints_the_foreground_over_hidden_background():
+    # Unlike "tolerance", which removes the hidden background pixels, "min" gives them the
+    # foreground depth; pixels far from the foreground keep their own depth.
+    d = _sparse_foreground_with_background()
+    out = windowed_min_filter(d, window=3)
+    assert (out[3:16, 3:16] == 2.0).all()
+    assert (out[:2] == 8.0).all() and (out > 0).all()
+
+
+def test_apply_occlusion_filter_dispatches_by_name():
+    d = _sparse_foreground_with_background()
+    assert OCCLUSION_FILTERS == ("tolerance", "min")
+    np.testing.assert_array_equal(apply_occlusion_filter(d, "tolerance", window=3, tau0=0.2, alpha=0.0),
+                                  min_filter_occlusion(d, window=3, tau0=0.2, alpha=0.0))
+    np.testing.assert_array_equal(apply_occlusion_filter(d, "min", window=5),
+                                  windowed_min_filter(d, window=5))
+    with pytest.raises(ValueError, match=r"^occlusion_filter: unknown filter 'median'; choose from"):
+        apply_occlusion_filter(d, "median")
+    with pytest.raises(ValueError, match="window"):
+        apply_occlusion_filter(d, "min", window=2)
+
+
 def test_density_counts():
     d = np.zeros((4, 5), np.float32)
     d[0, :3] = 1.0
@@ -96,5 +156,7 @@ def test_bad_filter_options(kw):
 def test_bad_maps():
     with pytest.raises(ValueError, match="depth"):
         min_filter_occlusion(np.zeros((0, 4)))
+    with pytest.raises(ValueError, match="depth"):
+        windowed_min_filter(np.ones(4))
     with pytest.raises(ValueError, match="shapes differ"):
         compare_depth(np.ones((2, 2)), np.ones((2, 3)))

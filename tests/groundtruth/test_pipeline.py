@@ -26,11 +26,14 @@ def test_simulated_gt_hides_the_wall_behind_a_panel():
     # A sparse map (5k points/s, one 0.1 s scan per pose) leaves gaps in the panel.
     kw = dict(seed=0, points_per_second=5_000, scans_per_pose=1, range_noise=0.0)
     raw = simulated_gt(scene, poses, K, H, W, window=1, **kw)
-    gt = simulated_gt(scene, poses, K, H, W, **kw)
     panel = (slice(8, 22), slice(11, 29))   # inside the panel: rows 7..22, cols 10..29
     assert (raw[0][panel] > 5).sum() > 0            # leaks without the filter
-    assert np.allclose(gt[0][panel][gt[0][panel] > 0], 2.0, atol=1e-4)
-    assert np.isclose(gt[0], 6.0, atol=1e-3).sum() > 50
+    for name in ("tolerance", "min"):
+        gt = simulated_gt(scene, poses, K, H, W, occlusion_filter=name, **kw)
+        assert np.allclose(gt[0][panel][gt[0][panel] > 0], 2.0, atol=1e-4), name
+        assert np.isclose(gt[0], 6.0, atol=1e-3).sum() > 50, name
+        if name == "min":   # the leaks take the panel's depth instead of being removed
+            np.testing.assert_array_equal(gt > 0, raw > 0)
 
 
 def test_simulated_gt_on_a_synthetic_scene():
@@ -48,6 +51,10 @@ def test_simulated_gt_on_a_synthetic_scene():
 def test_options_and_bad_input():
     with pytest.raises(ValueError, match="unknown options"):
         simulated_gt(wall(), np.eye(4)[None], K, H, W, 0, windw=3)
+    with pytest.raises(ValueError, match="occlusion_filter: unknown filter 'mni'"):
+        simulated_gt(wall(), np.eye(4)[None], K, H, W, 0, occlusion_filter="mni")
+    with pytest.raises(ValueError, match="occlusion_filter: unknown filter"):
+        gt_from_map(np.ones((3, 3)), np.eye(4), K, H, W, occlusion_filter="")
     with pytest.raises(ValueError, match="image size"):
         simulated_gt(wall(), np.eye(4)[None], K, 0, W, 0)
     with pytest.raises(ValueError, match="no points"):

@@ -21,6 +21,7 @@ import sys
 import numpy as np
 
 from .io import read_map, read_poses, write_depth_png, write_ply
+from .occlusion import OCCLUSION_FILTERS, check_occlusion_filter
 from .pipeline import GT_DEFAULTS, gt_from_map, simulate_map
 from .projection import check_pose
 
@@ -42,10 +43,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--scans-per-pose", type=int, default=GT_DEFAULTS["scans_per_pose"])
     p.add_argument("--range-noise", type=float, default=GT_DEFAULTS["range_noise"], help="metres")
     p.add_argument("--save-map", help="--simulate: also write the accumulated map (.ply or .npy)")
+    # No argparse `choices`: a bad name gets the same one-line error as every other bad input.
+    p.add_argument("--occlusion-filter", default=GT_DEFAULTS["occlusion_filter"],
+                   help=f"{' or '.join(OCCLUSION_FILTERS)}: 'tolerance' keeps or removes each pixel "
+                        "(--tau0/--alpha), 'min' is the paper's plain windowed minimum "
+                        f"(default {GT_DEFAULTS['occlusion_filter']})")
     p.add_argument("--window", default=GT_DEFAULTS["window"],
                    help="min-filter window: odd integer, or auto (3 at 160 px wide, 5 at 320, 7 at 640)")
-    p.add_argument("--tau0", type=float, default=GT_DEFAULTS["tau0"], help="min-filter tolerance, metres")
-    p.add_argument("--alpha", type=float, default=GT_DEFAULTS["alpha"], help="min-filter tolerance, x depth")
+    p.add_argument("--tau0", type=float, default=GT_DEFAULTS["tau0"],
+                   help="'tolerance' filter: absolute tolerance, metres")
+    p.add_argument("--alpha", type=float, default=GT_DEFAULTS["alpha"],
+                   help="'tolerance' filter: relative tolerance, x depth")
     p.add_argument("--max-depth", type=float, default=GT_DEFAULTS["max_depth"], help="metres")
     return p
 
@@ -83,7 +91,9 @@ def _run(args) -> str:
             window = int(window)
         except ValueError:
             raise ValueError(f"--window: expected an odd integer or 'auto', got {window!r}") from None
-    filt = dict(window=window, tau0=args.tau0, alpha=args.alpha, max_depth=args.max_depth)
+    check_occlusion_filter(args.occlusion_filter, "--occlusion-filter")
+    filt = dict(occlusion_filter=args.occlusion_filter, window=window, tau0=args.tau0, alpha=args.alpha,
+                max_depth=args.max_depth)
     stamps = None
     if args.map:
         if not args.poses:
@@ -130,8 +140,8 @@ def _run(args) -> str:
             else:
                 write_ply(args.save_map, world)
     dens = float((gts > 0).mean())
-    return (f"tofjax gt: wrote {len(gts)} GT frames ({h}x{w}, mean density {dens:.3f}, "
-            f"{len(world)} map points) to {os.path.join(args.out, 'gt')}")
+    return (f"tofjax gt: wrote {len(gts)} GT frames ({h}x{w}, {args.occlusion_filter} filter, "
+            f"mean density {dens:.3f}, {len(world)} map points) to {os.path.join(args.out, 'gt')}")
 
 
 def main(argv: list[str] | None = None) -> int:

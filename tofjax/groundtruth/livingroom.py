@@ -1,8 +1,8 @@
 """Reconstruction GT on third-party data: the ICL-NUIM living-room sample in ../shared/data.
 
 Frames 0-3 (uint16 mm depth + camera-to-world odometry) are back-projected and fused into a
-world-frame map, which is projected into frame 4's pose, min-filtered and scored against
-frame 4's own depth.
+world-frame map, which is projected into frame 4's pose, min-filtered ("tolerance" or the
+paper's plain "min") and scored against frame 4's own depth.
 """
 
 from __future__ import annotations
@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from .io import read_depth_png, read_poses
-from .occlusion import compare_depth, min_filter_occlusion
+from .occlusion import apply_occlusion_filter, check_occlusion_filter, compare_depth
+from .pipeline import GT_DEFAULTS
 from .projection import backproject_depth, project_points
 
 __all__ = ["DEFAULT_ROOT", "load_sequence", "fuse_and_score"]
@@ -41,24 +42,29 @@ def load_sequence(root=DEFAULT_ROOT):
 
 
 def fuse_and_score(root=DEFAULT_ROOT, *, map_frames=(0, 1, 2, 3), target: int = 4,
-                   windows=(1, 3, 5), tau0: float = 0.05, alpha: float = 0.02,
-                   stride: int = 1) -> dict:
+                   occlusion_filter: str = GT_DEFAULTS["occlusion_filter"], windows=(1, 3, 5),
+                   tau0: float = 0.05, alpha: float = 0.02, stride: int = 1) -> dict:
     """Fuse `map_frames` into a map, project into `target`, score against its depth.
 
     Args:
       root: sequence folder. map_frames: frames fused into the map. target: frame scored.
-      windows: min-filter windows to try (1 = no filter). tau0, alpha: filter tolerances;
-        smaller than the LiDAR defaults because this depth is dense and near (1-3 m).
+      occlusion_filter: "tolerance" or "min" (`occlusion.apply_occlusion_filter`).
+      windows: min-filter windows to try (1 = no filter). tau0, alpha: "tolerance" filter
+        tolerances; smaller than the LiDAR defaults because this depth is dense and near (1-3 m).
       stride: back-project every stride-th pixel of the map frames.
 
     Returns:
-      dict: n_map_points, {window: compare_depth dict (test = projected map, ref = target
-      depth)}, and the maps `gt` {window: (H, W)} and `target_depth` (H, W) metres.
+      dict: n_map_points, occlusion_filter, scores {window: compare_depth dict (test =
+      projected map, ref = target depth)}, and the maps `gt` {window: (H, W)} and
+      `target_depth` (H, W) metres.
     """
+    check_occlusion_filter(occlusion_filter)
     depths, poses, K = load_sequence(root)
     h, w = depths.shape[1:]
     world = np.concatenate([backproject_depth(depths[i], K, poses[i], stride=stride) for i in map_frames])
     raw = project_points(world, poses[target], K, h, w)
-    gts = {win: min_filter_occlusion(raw, window=win, tau0=tau0, alpha=alpha) for win in windows}
+    gts = {win: apply_occlusion_filter(raw, occlusion_filter, window=win, tau0=tau0, alpha=alpha)
+           for win in windows}
     scores = {win: compare_depth(g, depths[target]) for win, g in gts.items()}
-    return dict(n_map_points=len(world), scores=scores, gt=gts, target_depth=depths[target])
+    return dict(n_map_points=len(world), occlusion_filter=occlusion_filter, scores=scores, gt=gts,
+                target_depth=depths[target])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .lidar import LivoxPattern, accumulate_map, drift_poses, simulate_scans, voxel_downsample
-from .occlusion import min_filter_occlusion
+from .occlusion import apply_occlusion_filter, check_occlusion_filter
 from .projection import as_intrinsics, check_points, check_pose, check_size, project_points
 
 __all__ = ["gt_from_map", "simulate_map", "simulated_gt", "auto_window", "GT_DEFAULTS"]
@@ -35,22 +35,25 @@ GT_DEFAULTS = dict(
     drift_translation_per_m=0.0,  # odometry error of the map (0 = perfect registration)
     drift_rotation_deg_per_m=0.0,
     voxel=0.0,                    # map voxel averaging, metres (0 = keep every point)
+    occlusion_filter="tolerance",  # one of occlusion.OCCLUSION_FILTERS; see README for why
     window="auto",              # odd int, or "auto" = auto_window(width)
-    tau0=0.10,
+    tau0=0.10,                  # tau0, alpha: tolerances of the "tolerance" filter only
     alpha=0.10,
     max_depth=40.0,
 )
 
 
-def gt_from_map(points_world, poses, K, height: int, width: int, *, window="auto",
+def gt_from_map(points_world, poses, K, height: int, width: int, *,
+                occlusion_filter: str = GT_DEFAULTS["occlusion_filter"], window="auto",
                 tau0: float = 0.10, alpha: float = 0.10, max_depth: float = 40.0) -> np.ndarray:
     """Project a world map into each pose and remove occluded points.
 
     Args:
       points_world: (M, 3) metres. poses: (F, 4, 4) or (4, 4) camera-to-world.
       K: (fx, fy, cx, cy) pixels or 3x3. height, width: pixels.
-      window, tau0, alpha: min-filter parameters (see `occlusion.min_filter_occlusion`);
-        window "auto" picks `auto_window(width)`.
+      occlusion_filter: "tolerance" or "min" (see `occlusion.apply_occlusion_filter`).
+      window, tau0, alpha: filter parameters; window "auto" picks `auto_window(width)`;
+        tau0 (metres) and alpha are used by "tolerance" only.
       max_depth: points beyond this z (metres) are not projected.
 
     Returns:
@@ -64,13 +67,14 @@ def gt_from_map(points_world, poses, K, height: int, width: int, *, window="auto
         raise ValueError(f"poses: expected (F, 4, 4) with F >= 1, got {poses.shape}")
     h, w = check_size(height, width)
     K = as_intrinsics(K)
+    check_occlusion_filter(occlusion_filter)   # before the projections, not after
     if window == "auto":
         window = auto_window(w)
     out = np.zeros((len(poses), h, w), np.float32)
     for i, pose in enumerate(poses):
         check_pose(pose, f"poses[{i}]")
         d = project_points(pts, pose, K, h, w, max_depth=max_depth)
-        out[i] = min_filter_occlusion(d, window=window, tau0=tau0, alpha=alpha)
+        out[i] = apply_occlusion_filter(d, occlusion_filter, window=window, tau0=tau0, alpha=alpha)
     return out
 
 
@@ -105,7 +109,8 @@ def simulate_map(scene, poses, seed: int, **options) -> np.ndarray:
 def simulated_gt(scene, poses, K, height: int, width: int, seed: int, **options) -> np.ndarray:
     """Reconstruction-based GT for a synthetic sequence (used by `make-data --gt-source
     reconstruction`): simulate Livox-like scans along `poses`, accumulate a world map, project
-    it into every pose with a z-buffer and remove occluded points with the min filter.
+    it into every pose with a z-buffer and remove occluded points with the occlusion filter
+    (`occlusion_filter` option: "tolerance" or "min").
 
     Args:
       scene: a `tofjax.data.synthetic` Scene (anything with `raycast`).
@@ -120,8 +125,10 @@ def simulated_gt(scene, poses, K, height: int, width: int, seed: int, **options)
         raise ValueError(f"simulated_gt: unknown options {sorted(unknown)} (known: {sorted(GT_DEFAULTS)})")
     opt = {**GT_DEFAULTS, **options}
     check_size(height, width)
+    check_occlusion_filter(opt["occlusion_filter"])   # fail before the slow scan simulation
     world = simulate_map(scene, poses, seed, **opt)
     if len(world) == 0:
         raise ValueError("simulated_gt: the simulated scans returned no points (nothing in range)")
-    return gt_from_map(world, poses, K, height, width, window=opt["window"], tau0=opt["tau0"],
-                       alpha=opt["alpha"], max_depth=opt["max_depth"])
+    return gt_from_map(world, poses, K, height, width, occlusion_filter=opt["occlusion_filter"],
+                       window=opt["window"], tau0=opt["tau0"], alpha=opt["alpha"],
+                       max_depth=opt["max_depth"])

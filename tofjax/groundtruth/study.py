@@ -10,25 +10,28 @@ Protocol (scaled down for a CPU). The rig holds still at the cut-off pose P0 for
 * exact: the renderer's exact z-depth at P0 (`tofjax.data.synthetic.render_frame`).
 
 Both maps are scored against the exact depth and against each other (RMSE, REL, MAE, max
-depth, densities), per scene and min-filter window, plus two diagnostics the exact depth
-makes possible: RMSE off depth edges (pixels more than one pixel from a >10 % jump of the
-exact depth; at edges a projected foreground point may win a pixel whose centre sees the
-background, which dominates the plain RMSE) and the share of "leaks", pixels whose GT lies
-more than max(0.3 m, 5 %) behind the reference (background seen through the foreground, what
-the min filter is there to remove).
+depth, densities), per scene, occlusion filter ("tolerance" or the paper's plain "min";
+`refilter` re-runs another filter on the stored projections without simulating again) and
+min-filter window, plus diagnostics the exact depth makes possible: RMSE off depth edges
+(pixels more than one pixel from a >10 % jump of the exact depth; at edges a projected
+foreground point may win a pixel whose centre sees the background, which dominates the plain
+RMSE), the share of "leaks", pixels whose GT lies more than max(0.3 m, 5 %) behind the
+reference (background seen through the foreground, what the min filter is there to remove),
+and the share of "outliers", off by more than that in either direction.
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-from .lidar import LivoxPattern, accumulate_map, drift_poses, simulate_scans
 from scipy import ndimage
 
-from .occlusion import compare_depth, min_filter_occlusion
+from .lidar import LivoxPattern, accumulate_map, drift_poses, simulate_scans
+from .occlusion import apply_occlusion_filter, check_occlusion_filter, compare_depth
+from .pipeline import GT_DEFAULTS
 from .projection import project_points
 
-__all__ = ["static_vs_motion", "study_table", "save_figure", "STUDY_DEFAULTS"]
+__all__ = ["static_vs_motion", "refilter", "study_table", "save_figure", "depth_edge_mask", "score_gt",
+           "STUDY_DEFAULTS"]
 
 STUDY_DEFAULTS = dict(
     height=120, width=160,
@@ -36,26 +39,53 @@ STUDY_DEFAULTS = dict(
     frame_seconds=0.1, points_per_second=50_000.0, range_noise=0.02, min_range=1.0,
     drift_translation_per_m=0.01,   # odometry random walk: 1 cm / sqrt(m) per axis ...
     drift_rotation_deg_per_m=0.05,  # ... and 0.05 deg / sqrt(m): LIO-like drift
+    occlusion_filter=GT_DEFAULTS["occlusion_filter"],
     windows=(1, 3, 5), tau0=0.10, alpha=0.10, max_depth=40.0,
 )
 
 
-def _edge_mask(exact: np.ndarray) -> np.ndarray:
-    """Pixels within one pixel of a > 10 % depth jump (or of a hit/miss boundary)."""
+def depth_edge_mask(exact: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels within one pixel of a > 10 % jump of `exact` (metres, 0 = miss) or of
+    a hit/miss boundary."""
     filled = np.where(exact > 0, exact, 1e3).astype(np.float32)
     hi = ndimage.maximum_filter(filled, 3)
     lo = ndimage.minimum_filter(filled, 3)
     return ndimage.binary_dilation(hi - lo > 0.1 * lo)
 
 
-def _score(test, ref, edges) -> dict:
+def score_gt(test, ref, edges) -> dict:
+    """`compare_depth(test, ref)` plus rmse_off_edges (m, pixels outside `edges`), leaks (share of
+    common pixels more than max(0.3 m, 5 %) behind ref) and outliers (share off by more than
+    that either way: a filter that paints foreground depth over background errs in front).
+
+    Args: test, ref: (H, W) metres, 0 = invalid. edges: (H, W) bool (`depth_edge_mask`).
+    """
     s = compare_depth(test, ref)
     both = (test > 0) & (ref > 0)
     diff = (test - ref)[both & ~edges]
     s["rmse_off_edges"] = float(np.sqrt(np.mean(diff.astype(np.float64) ** 2))) if diff.size else float("nan")
-    behind = both & (test - ref > np.maximum(0.3, 0.05 * ref))
+    gross = np.maximum(0.3, 0.05 * ref)
+    behind = both & (test - ref > gross)
     s["leaks"] = float(behind.sum() / max(both.sum(), 1))
+    s["outliers"] = float((both & (np.abs(test - ref) > gross)).sum() / max(both.sum(), 1))
     return s
+
+
+def _filter_and_score(raw: dict, exact: np.ndarray, opt: dict) -> dict:
+    """{window: {"maps": {"static", "motion"}, "scores": {pair: scores}}} for opt's filter."""
+    edges = depth_edge_mask(exact)
+    by_window = {}
+    for win in opt["windows"]:
+        maps = {k: apply_occlusion_filter(v, opt["occlusion_filter"], window=win, tau0=opt["tau0"],
+                                          alpha=opt["alpha"])
+                for k, v in raw.items()}
+        scores = {
+            "D_static vs exact": score_gt(maps["static"], exact, edges),
+            "D_motion vs exact": score_gt(maps["motion"], exact, edges),
+            "D_motion vs D_static": score_gt(maps["motion"], maps["static"], edges),
+        }
+        by_window[win] = dict(maps=maps, scores=scores)
+    return by_window
 
 
 def static_vs_motion(kind: str, seed: int = 0, **options) -> dict:
@@ -67,9 +97,9 @@ def static_vs_motion(kind: str, seed: int = 0, **options) -> dict:
 
     Returns:
       dict with `kind`, `pose` (4, 4) P0, `exact` (H, W) float32 metres, `raw` {"static",
-      "motion"} unfiltered projections, `windows` {w: {"maps": {"static", "motion"},
-      "scores": {pair: compare_depth dict + rmse_off_edges, leaks}}}, `points` counts and
-      the options used.
+      "motion"} unfiltered projections, `occlusion_filter` (the filter's name), `windows`
+      {w: {"maps": {"static", "motion"}, "scores": {pair: `score_gt` dict}}}, `points` counts
+      and the options used.
     """
     from tofjax.data.synthetic import camera_trajectory, intrinsics_for_size, make_scene, render_frame
 
@@ -77,6 +107,7 @@ def static_vs_motion(kind: str, seed: int = 0, **options) -> dict:
     unknown = set(options) - set(STUDY_DEFAULTS)
     if unknown:
         raise ValueError(f"static_vs_motion: unknown options {sorted(unknown)}")
+    check_occlusion_filter(opt["occlusion_filter"])
     h, w = opt["height"], opt["width"]
     scene = make_scene(kind, seed)
     K = intrinsics_for_size(h, w)
@@ -99,37 +130,47 @@ def static_vs_motion(kind: str, seed: int = 0, **options) -> dict:
     motion_map = accumulate_map(motion_frames, est)
 
     exact = render_frame(scene, p0, K, h, w, max_depth=opt["max_depth"])["depth"]
-    edges = _edge_mask(exact)
     raw = {}
     for name, cloud in (("static", static_map), ("motion", motion_map)):
         if len(cloud) == 0:
             raise ValueError(f"static_vs_motion: no {name} LiDAR returns in scene {kind!r}")
         raw[name] = project_points(cloud, p0, K, h, w, max_depth=opt["max_depth"])
-    by_window = {}
-    for win in opt["windows"]:
-        maps = {k: min_filter_occlusion(v, window=win, tau0=opt["tau0"], alpha=opt["alpha"])
-                for k, v in raw.items()}
-        scores = {
-            "D_static vs exact": _score(maps["static"], exact, edges),
-            "D_motion vs exact": _score(maps["motion"], exact, edges),
-            "D_motion vs D_static": _score(maps["motion"], maps["static"], edges),
-        }
-        by_window[win] = dict(maps=maps, scores=scores)
-    return dict(kind=kind, seed=seed, pose=p0, exact=exact, raw=raw, windows=by_window,
+    return dict(kind=kind, seed=seed, pose=p0, exact=exact, raw=raw,
+                occlusion_filter=opt["occlusion_filter"], windows=_filter_and_score(raw, exact, opt),
                 points={"static": len(static_map), "motion": len(motion_map)}, options=opt)
 
 
+def refilter(result: dict, occlusion_filter: str, **filter_options) -> dict:
+    """The same study result with another occlusion filter (or windows, tau0, alpha) applied to
+    its stored unfiltered projections: comparing filters needs no second scan simulation.
+
+    Args:
+      result: a `static_vs_motion` result. occlusion_filter: "tolerance" or "min".
+      filter_options: overrides of windows, tau0, alpha.
+
+    Returns:
+      a new result dict of the same layout (the input is not modified).
+    """
+    unknown = set(filter_options) - {"windows", "tau0", "alpha"}
+    if unknown:
+        raise ValueError(f"refilter: unknown options {sorted(unknown)} (known: alpha, tau0, windows)")
+    check_occlusion_filter(occlusion_filter)
+    opt = {**result["options"], **filter_options, "occlusion_filter": occlusion_filter}
+    return {**result, "occlusion_filter": occlusion_filter, "options": opt,
+            "windows": _filter_and_score(result["raw"], result["exact"], opt)}
+
+
 def study_table(results: list[dict]) -> str:
-    """Markdown table, one row per scene, min-filter window and comparison (Table-3-like)."""
-    head = ("| scene | window | comparison | RMSE (m) | RMSE off edges (m) | REL | MAE (m) "
+    """Markdown table, one row per scene, filter, min-filter window and comparison (Table-3-like)."""
+    head = ("| scene | window | comparison | filter | RMSE (m) | RMSE off edges (m) | REL | MAE (m) "
             "| max depth test / ref (m) | density test / ref | leaks |")
-    lines = [head, "|" + " --- |" * 10]
+    lines = [head, "|" + " --- |" * 11]
     for r in results:
         for win, entry in r["windows"].items():
             for pair, s in entry["scores"].items():
                 lines.append(
-                    f"| {r['kind']} | {win}x{win} | {pair} | {s['rmse']:.3f} | {s['rmse_off_edges']:.3f} "
-                    f"| {s['rel']:.4f} | {s['mae']:.3f} "
+                    f"| {r['kind']} | {win}x{win} | {pair} | {r['occlusion_filter']} | {s['rmse']:.3f} "
+                    f"| {s['rmse_off_edges']:.3f} | {s['rel']:.4f} | {s['mae']:.3f} "
                     f"| {s['max_depth_test']:.1f} / {s['max_depth_ref']:.1f} "
                     f"| {s['density_test']:.3f} / {s['density_ref']:.3f} | {s['leaks']:.4f} |"
                 )
@@ -161,7 +202,7 @@ def save_figure(results: list[dict], path, window: int | None = None) -> None:
         both = (maps["motion"] > 0) & (r["exact"] > 0)
         err = np.where(both, np.abs(maps["motion"] - r["exact"]), np.nan)
         im = ax_row[3].imshow(err, cmap="magma", vmin=0, vmax=0.3, interpolation="nearest")
-        ax_row[3].set_title(f"|D_motion - exact| ({win}x{win})\nRMSE "
+        ax_row[3].set_title(f"|D_motion - exact| ({r['occlusion_filter']} {win}x{win})\nRMSE "
                             f"{scores['D_motion vs exact']['rmse']:.2f} m", fontsize=8)
         fig.colorbar(im, ax=ax_row[3], fraction=0.046, pad=0.02, label="error (m), clipped 0.3")
         for ax in ax_row:
