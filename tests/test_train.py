@@ -134,3 +134,30 @@ def test_resumed_log_drops_rows_after_the_checkpoint(tmp_path):
         w.write_scalars(4, {"loss": 40.0})
     rows = read_jsonl(os.path.join(tmp_path, "train.jsonl"))
     assert [(r["step"], r["loss"]) for r in rows] == [(1, 1.0), (2, 2.0), (3, 3.0), (4, 40.0)]
+
+
+def test_paper_recipe_switches_at_the_right_global_steps(tmp_path):
+    """The paper's 80-epoch recipe with one step per epoch: the log shows the multi-scale loss
+    weights switch after epochs 60 and 75 and the rate halve after epochs 28, 36, 48, 60, 72."""
+    from standin import load_config
+
+    paper = load_config("laser_tof")
+    cfg = tiny_config(num_train_steps=80, steps_per_epoch=1, num_epochs=80, log_every_steps=1,
+                      checkpoint_every_steps=1000)
+    cfg.optim = paper.optim
+    cfg.loss.scale_weights = paper.loss.scale_weights
+    train.train_and_evaluate(cfg, str(tmp_path), model=TinyNet(), progress=False,
+                             loader_fn=loader_fn_for(make_records(4, 16, 24, 8)))
+    rows = {r["step"]: r for r in read_jsonl(os.path.join(tmp_path, "train.jsonl"))}
+    assert sorted(rows) == list(range(1, 81)) and all(r["finite"] for r in rows.values())
+    weights = {s: (r["w_full"], r["w_half"], r["w_quarter"]) for s, r in rows.items()}
+    assert {weights[s] for s in range(1, 61)} == {(0.8, 0.16, 0.04)}
+    assert {weights[s] for s in range(61, 76)} == {(0.9, 0.08, 0.02)}
+    assert {weights[s] for s in range(76, 81)} == {(1.0, 0.0, 0.0)}
+    # Warm-up is the first epoch (one step): lr * 1 / 2, kept, then halved from epochs 29, 37, ...
+    base = 1.5e-4 * 1 / 2
+    expected = {s: base * 0.5 ** sum(s > e for e in (28, 36, 48, 60, 72)) for s in range(1, 81)}
+    np.testing.assert_allclose([rows[s]["lr"] for s in range(1, 81)],
+                               [expected[s] for s in range(1, 81)], rtol=1e-6)
+    assert rows[28]["lr"] == pytest.approx(base) and rows[29]["lr"] == pytest.approx(base / 2)
+    assert rows[73]["lr"] == pytest.approx(base / 32)

@@ -286,7 +286,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
         bar = tqdm(range(start, total), initial=start, total=total, desc="train", disable=not progress)
         for step in bar:
             epoch = step // spe
-            weights = jnp.asarray(losses.scale_weights_for_epoch(epoch, sched), jnp.float32)
+            scale_weights = losses.scale_weights_for_epoch(epoch, sched)
+            weights = jnp.asarray(scale_weights, jnp.float32)
             batch = parallel.shard_batch(next(data_it), mesh)
             state, m = p_train(state, batch, weights, jax.random.fold_in(dropout_base, step))
             m = jax.device_get(m)  # a sync per step: non-finite steps are caught as they happen
@@ -299,7 +300,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
             done = step + 1
             if done % config.log_every_steps == 0 or done == total or not bool(m["finite"]):
                 train_log.write_scalars(done, {**{k: v for k, v in m.items()}, "epoch": epoch + 1,
-                                               "skipped_steps": skipped})
+                                               "skipped_steps": skipped,
+                                               **dict(zip(("w_full", "w_half", "w_quarter"),
+                                                          scale_weights))})
                 bar.set_postfix(loss=f"{float(m['loss']):.4f}", epoch=epoch + 1)
             end_of_epoch = done % spe == 0
             val_metrics = None
