@@ -83,3 +83,57 @@ def test_checkpoint_from_another_config_is_refused(tmp_path):
     with pytest.raises(checkpointing.CheckpointError, match=r"model.knn_k=20.*model.knn_k=10"):
         train.train_and_evaluate(other, str(tmp_path), model=TinyNet(), progress=False,
                                  loader_fn=loader_fn_for(records))
+
+
+# ABLATION_ROWS before the rows followed the paper's table (read as cumulative additions).
+_OLD_ROWS = {
+    "A": dict(use_branch3d=False, use_jpp=False, use_mxca=False, use_spn=False),
+    "B": dict(use_branch3d=False, use_jpp=False, use_mxca=False, use_spn=True),
+    "C": dict(use_branch3d=True, use_jpp=False, use_mxca=False, use_spn=True),
+    "D": dict(use_branch3d=True, use_jpp=True, use_mxca=False, use_spn=True),
+    "E": dict(use_branch3d=True, use_jpp=True, use_mxca=True, use_spn=False),
+    "F": dict(use_branch3d=True, use_jpp=True, use_mxca=True, use_spn=True),
+}
+
+
+def _old_row_config(row):
+    cfg = tiny_config()
+    for field in ("use_dyspn", "use_stage0_lgfi", "branch3d_interaction"):
+        del cfg.model[field]
+    for key, value in _OLD_ROWS[row].items():
+        cfg.model[key] = value
+    return cfg
+
+
+def _row_config(row, **overrides):
+    from tofjax.models.toformer import ABLATION_ROWS
+
+    cfg = tiny_config(**overrides)
+    cfg.model.update(ABLATION_ROWS[row])
+    return cfg
+
+
+@pytest.mark.parametrize("row", ["A", "B", "C", "D", "E"])
+def test_workdir_of_an_old_ablation_row_is_refused(tmp_path, state, row):
+    mgr = checkpointing.make_manager(str(tmp_path))
+    checkpointing.save(mgr, 1, state, None, _old_row_config(row))
+    mgr.wait_until_finished()
+    with pytest.raises(checkpointing.CheckpointError, match=r"checkpoint was written with model\."):
+        train.train_and_evaluate(_row_config(row, num_train_steps=2), str(tmp_path), model=TinyNet(),
+                                 progress=False, loader_fn=loader_fn_for(make_records(8, 16, 24, 8)))
+
+
+def test_old_full_model_workdir_still_loads(tmp_path, state):
+    """F (converted reference weights) built the same network before and after the rename."""
+    mgr = checkpointing.make_manager(str(tmp_path))
+    checkpointing.save(mgr, 1, state, None, _old_row_config("F"))
+    mgr.wait_until_finished()
+    saved = checkpointing.read_config(checkpointing.make_manager(str(tmp_path)), 1)
+    assert saved["model"] == checkpointing._config_json(_row_config("F"))["model"]
+    restored, step = checkpointing.restore(checkpointing.make_manager(str(tmp_path)), None, state,
+                                           config=_row_config("F"))
+    assert step == 1
+    # The old B (no 3D branch, stage-0 LGFI kept, SPN) is today's E, not today's B.
+    b = checkpointing.upgrade_legacy_model_section(dict(_OLD_ROWS["B"]))
+    checkpointing.check_compatible({"model": {**_row_config("E").model.to_dict(), **b}},
+                                   _row_config("E"), "old B")

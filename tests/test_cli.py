@@ -87,6 +87,8 @@ def test_bench_cli_tiny(tmp_path):
     assert bench.main(["--sizes", "32x48", "--points", "64", "--repeats", "1", "--out", out]) == 0
     res = json.load(open(out))
     assert res["parameters"] == 7_610_537 and res["sizes"][0]["gflops"] > 0
+    assert res["paper"] == {"row": "F", "gflops_480x640": 507.49, "parameters": 7_610_537}
+    assert 0 < res["sizes"][0]["gflops_conv_linear"] < res["sizes"][0]["gflops_paper_convention"]
 
 
 def test_bad_inputs_are_one_line_errors(demo_dir, tmp_path, capsys):

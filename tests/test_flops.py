@@ -1,10 +1,12 @@
-"""MAC counting from the jaxpr, against hand counts."""
+"""MAC counting from the jaxpr and per layer (the paper's convention), against hand counts."""
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tofjax.flops import count_macs
+from tofjax.flops import count_macs, paper_convention_counts
+from tofjax.models.layers import ChannelAttention, ConvTranspose3x3s2, DepthwiseConv3x3
 from tofjax.ops.image import conv_transpose_3x3_s2
 
 
@@ -34,3 +36,35 @@ def test_counts_inside_nested_jit():
     inner = jax.jit(lambda a, b: a @ b)
     assert count_macs(lambda a, b: inner(a, b) + 1, a, b)["dot"] == 4 * 3 * 6
     np.testing.assert_equal(count_macs(lambda a: a * 2, a)["macs"], 0)
+
+
+class _Layers(nn.Module):
+    """One layer of each kind paper_convention_counts has a rule for, plus one it ignores."""
+
+    @nn.compact
+    def __call__(self, x):
+        y = nn.Conv(5, (3, 3))(x)                                   # (2, 8, 10, 5)
+        y = nn.BatchNorm(use_running_average=True)(y)
+        y = DepthwiseConv3x3()(y)
+        y = ChannelAttention(ratio=5)(y) * y                        # fc: 1x1 5->1->5 on (2,1,1,5), twice
+        y = ConvTranspose3x3s2(4)(y)                                # (2, 16, 20, 4)
+        y = nn.LayerNorm()(y)                                       # no rule: 0
+        return nn.Dense(7)(y)                                       # (2, 16, 20, 7)
+
+
+def test_paper_convention_counts_layer_by_layer():
+    x = jnp.ones((2, 8, 10, 3))
+    model = _Layers()
+    variables = jax.eval_shape(lambda: model.init(jax.random.key(0), x))
+    got = paper_convention_counts(model.apply, variables, x)
+    conv = 2 * 8 * 10 * 5 * 3 * 9
+    depthwise = 2 * 8 * 10 * 5 * 9
+    channel_fc = 2 * (2 * 1 * 5 + 2 * 5 * 1)                        # avg and max branch
+    transposed = 2 * 16 * 20 * 4 * 5 * 9                            # per output pixel
+    dense = 2 * 16 * 20 * 7 * 4
+    assert got["conv_linear"] == conv + depthwise + channel_fc + transposed + dense
+    bn = 4 * 2 * 8 * 10 * 5
+    avg_pool = 2 * 5 * (8 * 10 + 1)
+    assert got["norm_pool"] == bn + avg_pool
+    assert got["gflops"] == 2 * (got["conv_linear"] + got["norm_pool"]) / 1e9
+    assert paper_convention_counts(model.apply, variables, x) == got  # not lost to a cached trace

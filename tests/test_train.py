@@ -88,7 +88,7 @@ def test_four_fake_devices_match_one(tmp_path):
 
 
 @pytest.mark.parametrize("name,arg", [("laser_tof", None), ("nyu", None), ("synthetic_demo", None),
-                                      ("ablation", "A"), ("ablation", "F")])
+                                      ("ablation", "A"), ("ablation", "F"), ("ablation", "F_sparse_to_dense")])
 def test_configs_load_and_match_the_paper(name, arg):
     from standin import load_config
 

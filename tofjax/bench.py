@@ -1,13 +1,14 @@
-"""`tofjax bench [--sizes 240x320,480x640] [--points 2000] [--out bench.json]`
+"""`tofjax bench [--config C] [--sizes 240x320,480x640] [--points 2000] [--out bench.json]`
 
-Parameter count, FLOPs from XLA's cost analysis, compile time, latency and peak memory of one
-eval-mode forward pass (batch 1) per image size, printed as a table and written as JSON.
-
-XLA counts 2 FLOPs per multiply-add in convolutions and matmuls and also counts element-wise
-work (activations, norms, softmax, sampling). The paper's 507.49 GFLOPs is 2 x ~254 G MACs of
-convolutions and linear layers counted the torch-profiler way, a stride-2 transposed convolution
-as a dense one over its output (4x its true work); `tofjax.flops.count_macs` reports both
-conventions: at 480x640, 230.2 G true MACs and 253.8 G (507.6 GFLOPs) in the paper's convention.
+Parameter count, FLOPs, compile time, latency and peak memory of one eval-mode forward pass
+(batch 1) per image size, printed as a table and written as JSON: `parameters` at the top level,
+per size `gflops_paper_convention` (the paper's way of counting, `tofjax.flops`), its
+`gflops_conv_linear` part (convolutions and linear layers only), `gmacs` (true multiply-adds of
+the jaxpr's convolutions and matmuls), `gflops` (XLA's cost analysis, which counts 2 per
+multiply-add plus element-wise work, after dead code is removed), compile time, latency, memory.
+With an ablation row's config (`experiments/configs/ablation.py:ROW`) `paper` holds that row's
+figures. At 480x640 the full model (F) counts 508.53 GFLOPs in the paper's convention (paper
+507.49; the README's ablation table has every row).
 """
 
 from __future__ import annotations
@@ -49,13 +50,14 @@ def bench_size(model, variables, h: int, w: int, n: int, repeats: int) -> dict:
     from tofjax.models.toformer import example_batch
 
     batch = example_batch(1, h, w, n)
-    fwd = jax.jit(lambda v, b: model.apply(v, b, train=False)["pred"])
-    t0 = time.perf_counter()
-    compiled = fwd.lower(variables, batch).compile()
-    compile_s = time.perf_counter() - t0
-    from tofjax.flops import count_macs
+    from tofjax.flops import count_macs, paper_convention_counts
 
-    macs = count_macs(lambda v, b: model.apply(v, b, train=False)["pred"], variables, batch)
+    forward = lambda v, b: model.apply(v, b, train=False)["pred"]  # noqa: E731
+    t0 = time.perf_counter()
+    compiled = jax.jit(forward).lower(variables, batch).compile()
+    compile_s = time.perf_counter() - t0
+    macs = count_macs(forward, variables, batch)
+    paper = paper_convention_counts(forward, variables, batch)
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     mem = compiled.memory_analysis()
@@ -72,7 +74,8 @@ def bench_size(model, variables, h: int, w: int, n: int, repeats: int) -> dict:
     elif mem is not None:  # CPU: XLA's static estimate of the program's buffers
         peak = int(mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
     return {"height": h, "width": w, "points": n, "gflops": float(cost.get("flops", float("nan"))) / 1e9,
-            "gmacs": macs["macs"] / 1e9, "gflops_torch_convention": 2 * macs["macs_torch_convention"] / 1e9,
+            "gmacs": macs["macs"] / 1e9, "gflops_paper_convention": paper["gflops"],
+            "gflops_conv_linear": 2 * paper["conv_linear"] / 1e9,
             "compile_s": compile_s, "latency_ms": 1000 * float(np.median(times)), "peak_memory_mb": (peak or 0) / 2**20,
             "memory_source": "device peak_bytes_in_use" if stats and "peak_bytes_in_use" in (stats or {}) else "XLA memory_analysis"}
 
@@ -86,6 +89,7 @@ def main(argv: list[str]) -> int:
     import jax
 
     from tofjax import train
+    from tofjax.models.toformer import PAPER_GFLOPS_480x640, PAPER_PARAMETERS, ablation_row_of
 
     config = fv.config
     model = train.build_model(config)
@@ -96,18 +100,27 @@ def main(argv: list[str]) -> int:
     variables = jax.jit(lambda k: model.init({"params": k}, train.dummy_batch(c0, 1), train=False))(jax.random.PRNGKey(0))
     n_params = sum(x.size for x in jax.tree.leaves(variables["params"]))
     rows = [bench_size(model, variables, h, w, fv.points, fv.repeats) for h, w in sizes]
+    row = ablation_row_of(train.model_config_from(config))
+    paper = {"row": row, "gflops_480x640": PAPER_GFLOPS_480x640.get(row),
+             "parameters": PAPER_PARAMETERS if row == "F" else None}
     result = {"parameters": int(n_params), "device": str(jax.devices()[0].device_kind),
-              "backend": jax.default_backend(), "paper": {"parameters": 7610537, "gflops_480x640": 507.49},
-              "sizes": rows}
+              "backend": jax.default_backend(), "paper": paper, "sizes": rows}
     with open(fv.out, "w", encoding="utf-8") as f:
         json.dump(result, f, indent=2)
-    print(f"parameters: {n_params:,} (paper 7,610,537); device {result['device']} ({result['backend']})")
-    print("| size | points | GFLOPs (XLA) | GMACs | GFLOPs (paper convention) | compile [s] | latency [ms] "
+    against = []
+    if paper["parameters"]:
+        against.append(f"paper {paper['parameters']:,}")
+    if paper["gflops_480x640"]:
+        against.append(f"paper {paper['gflops_480x640']} GFLOPs at 480x640")
+    print(f"parameters: {n_params:,}; ablation row {row or '(none)'}"
+          f"{' (' + ', '.join(against) + ')' if against else ''}; "
+          f"device {result['device']} ({result['backend']})")
+    print("| size | points | GFLOPs (paper convention) | GFLOPs (XLA) | GMACs | compile [s] | latency [ms] "
           "| peak memory [MiB] |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
-        print(f"| {r['height']}x{r['width']} | {r['points']} | {r['gflops']:.2f} | {r['gmacs']:.2f} | "
-              f"{r['gflops_torch_convention']:.2f} | {r['compile_s']:.1f} | {r['latency_ms']:.1f} | "
+        print(f"| {r['height']}x{r['width']} | {r['points']} | {r['gflops_paper_convention']:.2f} | "
+              f"{r['gflops']:.2f} | {r['gmacs']:.2f} | {r['compile_s']:.1f} | {r['latency_ms']:.1f} | "
               f"{r['peak_memory_mb']:.0f} |")
     print(f"written: {fv.out}")
     return 0

@@ -89,6 +89,38 @@ def check_compatible(saved: dict, config: ml_collections.ConfigDict, where: str)
                     f"this config has {section}.{key}={b.get(key)!r}")
 
 
+# Before the ablation rows followed the paper's table the model had use_spn, use_mxca and use_jpp.
+LEGACY_SWITCHES = ("use_spn", "use_mxca", "use_jpp")
+
+
+def upgrade_legacy_model_section(model: dict) -> dict:
+    """A saved model section with the old ablation switches, in today's fields.
+
+    Settings that built a network that still exists are translated: on (the full model F:
+    converted reference weights and their fine-tunings), use_jpp=False (now "sparse_to_dense":
+    the same layers and output), and use_mxca without the 3D branch (it changed nothing there).
+    Settings whose network no longer exists are named in `removed_variant`, a field no config
+    has, so that `check_compatible` refuses them with its usual message and building the model
+    from them fails on the unknown field.
+    """
+    if not any(key in model for key in LEGACY_SWITCHES):
+        return model
+    model = dict(model)
+    branch3d = model.get("use_branch3d", True)
+    spn, mxca, jpp = (model.pop(key, True) for key in LEGACY_SWITCHES)
+    model["use_dyspn"] = bool(spn)
+    model["use_stage0_lgfi"] = True  # the old model always had it
+    model["branch3d_interaction"] = "jpp" if jpp or not branch3d else "sparse_to_dense"
+    removed = []
+    if not spn:
+        removed.append("use_spn=False, which also removed the guidance and confidence heads")
+    if not mxca and branch3d:
+        removed.append("use_mxca=False, which narrowed stage 0's XCA to the 2D channels")
+    if removed:
+        model["removed_variant"] = "; ".join(removed)
+    return model
+
+
 def resolve_step(manager: ocp.CheckpointManager, which: str | int | None) -> int:
     """"latest" / None, "best" (lowest validation RMSE) or a step number -> an existing step."""
     steps = sorted(manager.all_steps())
@@ -109,14 +141,17 @@ def resolve_step(manager: ocp.CheckpointManager, which: str | int | None) -> int
 
 
 def read_config(manager: ocp.CheckpointManager, step: int) -> dict:
-    """The config JSON saved with `step`."""
+    """The config JSON saved with `step` (a model section of an older tofjax upgraded)."""
     where = os.path.join(str(manager.directory), str(step))
     try:
         restored = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
     except Exception as e:  # orbax raises a variety of types for missing or garbled files
         raise CheckpointError(f"{where}: cannot read the saved config ({type(e).__name__}: "
                               f"{str(e).splitlines()[0] if str(e) else ''})") from None
-    return dict(restored["config"])
+    saved = dict(restored["config"])
+    if isinstance(saved.get("model"), dict):
+        saved["model"] = upgrade_legacy_model_section(saved["model"])
+    return saved
 
 
 def restore(manager: ocp.CheckpointManager, step: int | None, target_state: Any,

@@ -1,18 +1,32 @@
-"""Multiply-accumulate counts of a jitted function, read off its jaxpr.
+"""Operation counts of a model, two ways.
 
-XLA's cost analysis counts 2 FLOPs per multiply-add *and* element-wise work, and profilers of
-the torch world (thop, fvcore) count a transposed convolution as a dense convolution over its
-output grid (4x its true work at stride 2). Counting the convolutions and matmuls of the jaxpr
-directly makes both conventions explicit:
+`count_macs`: multiply-adds read off the jaxpr of a function, every `conv_general_dilated` and
+`dot_general` (attention products and kNN distances included; the depthwise 3x3 convolutions,
+computed as shifted slices, are not seen):
 
-    macs                 true multiply-adds of conv_general_dilated and dot_general
+    macs                   true multiply-adds
     macs_torch_convention  the same with stride-2 transposed convolutions counted per output pixel
+
+`paper_convention_counts`: per layer, the way the paper's counter counts (thop, which the
+reference code imports: one rule per torch layer type, applied to each layer call):
+
+    conv_linear  multiply-adds of every convolution (dense, grouped, depthwise) and linear layer;
+                 a transposed convolution counted per *output* pixel (Cin x 3 x 3 each), 4x its
+                 true work at stride 2
+    norm_pool    4 ops per element of each BatchNorm (normalise, then scale and shift) and
+                 H x W + 1 ops per channel of each global average pool (CBAM channel attention)
+
+and nothing else: no attention products, kNN distances, deformable sampling, activations,
+LayerNorm (a custom class in the reference, unknown to thop) or resizes. The paper's GFLOPs are
+2 x (conv_linear + norm_pool): the rows of its ablation without the 3D branch come out exactly
+(README, "Ablation rows").
 """
 
 from __future__ import annotations
 
 from typing import Callable
 
+import flax.linen as nn
 import jax
 import numpy as np
 from jax.extend import core as jax_core
@@ -54,3 +68,46 @@ def count_macs(fn: Callable, *args) -> dict[str, float]:
     _count(jax.make_jaxpr(fn)(*args).jaxpr, totals)
     return {"conv": totals["conv"], "dot": totals["dot"], "macs": totals["conv"] + totals["dot"],
             "macs_torch_convention": totals["conv_torch"] + totals["dot"]}
+
+
+def _layer_ops(module: nn.Module, x, y) -> tuple[float, float]:
+    """(conv_linear MACs, norm_pool ops) of one layer call with input x and output y."""
+    from tofjax.models.layers import ChannelAttention, ConvTranspose3x3s2, DepthwiseConv3x3
+
+    if isinstance(module, nn.Conv):
+        window = int(np.prod(module.kernel_size))
+        return float(y.size) * (x.shape[-1] // module.feature_group_count) * window, 0.0
+    if isinstance(module, nn.Dense):
+        return float(y.size) * x.shape[-1], 0.0
+    if isinstance(module, DepthwiseConv3x3):
+        return float(y.size) * 9, 0.0
+    if isinstance(module, ConvTranspose3x3s2):
+        return float(y.size) * x.shape[-1] * 9, 0.0  # per output pixel
+    if isinstance(module, nn.BatchNorm):
+        return 0.0, 4.0 * x.size
+    if isinstance(module, ChannelAttention):  # its global average pool; the max pool counts 0
+        return 0.0, float(x.size) + x.shape[0] * x.shape[-1]
+    return 0.0, 0.0
+
+
+def paper_convention_counts(fn: Callable, *args) -> dict[str, float]:
+    """-> {"conv_linear", "norm_pool", "gflops"} of fn(*args), a function applying Flax modules.
+
+    Counted per layer call as in the module docstring; gflops = 2 (conv_linear + norm_pool) / 1e9.
+    Traced with jax.eval_shape: nothing is compiled or run, args may be ShapeDtypeStructs.
+    """
+    totals = {"conv_linear": 0.0, "norm_pool": 0.0}
+
+    def count(call, args, kwargs, context):
+        y = call(*args, **kwargs)
+        if context.method_name == "__call__" and args:
+            macs, ops = _layer_ops(context.module, args[0], y)
+            totals["conv_linear"] += macs
+            totals["norm_pool"] += ops
+        return y
+
+    with nn.intercept_methods(count):
+        # A fresh function each time: eval_shape caches traces by function, and a cached trace
+        # would not call the layers (nor count them) again.
+        jax.eval_shape(lambda *a: fn(*a), *args)
+    return {**totals, "gflops": 2 * (totals["conv_linear"] + totals["norm_pool"]) / 1e9}

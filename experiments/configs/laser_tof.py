@@ -31,10 +31,11 @@ def get_config() -> ml_collections.ConfigDict:
     c.model = m = ml_collections.ConfigDict()
     m.knn_k = 20  # neighbours per point in the EdgeConv layers
     m.max_depth = 40.0  # metres; output clamp and loss clamp
-    m.use_spn = True
-    m.use_mxca = True
-    m.use_branch3d = True
-    m.use_jpp = True
+    # Ablation switches (experiments/configs/ablation.py sets them per row of the paper's table).
+    m.use_dyspn = True  # False: no DySPN refinement (the decoder's guidance/confidence heads stay)
+    m.use_stage0_lgfi = True  # False: no LGFI block in stage 0, hence no MXCA
+    m.use_branch3d = True  # False: no 3D point branch, stage 0 on the 64 2D channels
+    m.branch3d_interaction = "jpp"  # "jpp" (dense-to-dense) | "sparse_to_dense" (the paper's w/o JPP)
     m.spn_iterations = 3
     m.point_features = "reference"
     m.knn_block_size = 0  # 0 = dense kNN; >0 trades speed for memory at large N

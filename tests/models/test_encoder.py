@@ -1,4 +1,4 @@
-"""Encoder pieces not pinned down by the golden fixture: stochastic depth, MXCA switch."""
+"""Encoder pieces not pinned down by the golden fixture: stochastic depth, stage-0 LGFI switch."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tofjax.models.encoder import LGFI, STAGE_DILATIONS, drop_path, stage_drop_path_rates
+from tofjax.models.encoder import STAGE_DILATIONS, Stage, drop_path, stage_drop_path_rates
 
 
 class _Branch(nn.Module):
@@ -36,13 +36,12 @@ def test_drop_path_rates_rise_linearly_over_all_blocks():
     assert np.all(np.diff(flat) > 0)
 
 
-def test_mxca_off_attends_over_the_2d_channels_only():
-    """attend_channels=64: XCA mixes channels 0..63 only; 64..95 get no attention update."""
-    x = jax.random.normal(jax.random.key(1), (1, 4, 4, 96))
-    module = LGFI(attend_channels=64)
-    params = module.init(jax.random.key(2), x)
-    assert params["params"]["xca"]["qkv"]["kernel"].shape == (64, 192)
-    _, state = module.apply(params, x, capture_intermediates=True)
-    assert state["intermediates"]["xca"]["__call__"][0].shape == (1, 16, 64)
-    full = LGFI().init(jax.random.key(2), x)
-    assert full["params"]["xca"]["qkv"]["kernel"].shape == (96, 288)
+def test_stage_without_lgfi_is_its_sdc_blocks_only():
+    """use_lgfi=False (no stage-0 MXCA): the LGFI block is absent, not bypassed."""
+    x = jax.random.normal(jax.random.key(1), (1, 4, 4, 64))
+    without = Stage((1, 2, 3), use_pos_emb=True, use_lgfi=False)
+    variables = without.init(jax.random.key(2), x)
+    assert sorted(variables["params"]) == ["0", "1", "2"]
+    with_lgfi = Stage((1, 2, 3), use_pos_emb=True).init(jax.random.key(2), x)["params"]
+    assert sorted(with_lgfi) == ["0", "1", "2", "3"] and "pos_embd" in with_lgfi["3"]
+    assert without.apply(variables, x).shape == x.shape

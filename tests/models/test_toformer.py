@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tofjax.models.toformer import ABLATION_ROWS, ToFormer, example_batch, model_config
-
-PAPER_PARAMETERS = 7_610_537
+from tofjax.flops import paper_convention_counts
+from tofjax.models.toformer import (ABLATION_ROWS, PAPER_GFLOPS_480x640, PAPER_PARAMETERS, ToFormer,
+                                    ablation_row_of, example_batch, model_config)
 
 
 def _count(tree) -> int:
@@ -26,21 +26,64 @@ def test_parameter_count_matches_paper():
     assert _count(shapes["params"]) == PAPER_PARAMETERS
 
 
-@pytest.mark.parametrize("row", sorted(ABLATION_ROWS))
-def test_each_ablation_row_builds(row):
+# Parameters of each row (F: the paper's 7,610,537; the paper gives no other row's count).
+ROW_PARAMETERS = {"A": 7_041_549, "B": 7_061_313, "C": 7_590_773, "D": 7_455_201, "E": 7_132_105,
+                  "F": PAPER_PARAMETERS, "F_sparse_to_dense": 7_579_081}
+
+
+def _row_config(row):
     cfg = model_config()
     cfg.update(ABLATION_ROWS[row])
-    shapes = _shapes(cfg, example_batch(1, 32, 32, 32))
-    n = _count(shapes["params"])
-    if row == "F":
-        assert n == PAPER_PARAMETERS
-    else:
-        assert n < PAPER_PARAMETERS  # every other row removes a part
-    params = shapes["params"]
-    assert ("branch3d_stage0" in params["encoder"]) == cfg.use_branch3d
-    assert ("dyspn" in params) == cfg.use_spn
+    return cfg
+
+
+@pytest.mark.parametrize("row", sorted(ABLATION_ROWS))
+def test_each_ablation_row_has_exactly_its_parts(row):
+    cfg = _row_config(row)
+    params = _shapes(cfg, example_batch(1, 32, 32, 32))["params"]
+    assert _count(params) == ROW_PARAMETERS[row]
+    encoder = params["encoder"]
+    assert ("branch3d_stage0" in encoder) == cfg.use_branch3d
+    assert ("dyspn" in params) == cfg.use_dyspn
+    assert {"gd_dec0.0", "cf_dec0.0"} <= set(params["decoder"])  # the heads stay without DySPN
+    stage0 = encoder["stages.0"]
+    assert ("3" in stage0) == cfg.use_stage0_lgfi and {"0", "1", "2"} <= set(stage0)
+    width = 96 if cfg.use_branch3d else 64
+    assert stage0["0"]["pwconv1"]["kernel"].shape == (width, 6 * width)
     if cfg.use_branch3d:
-        assert ("dcn5.0" in params["encoder"]["branch3d_stage0"]) == cfg.use_jpp
+        branch = encoder["branch3d_stage0"]
+        assert ("dcn5.0" in branch) == (cfg.branch3d_interaction == "jpp")
+        assert branch["conv7.1"]["kernel"].shape == (1, 1, 64, 32)
+
+
+def test_rows_follow_the_papers_table():
+    has = {row: (sw["use_dyspn"], sw["use_stage0_lgfi"], sw["use_branch3d"])
+           for row, sw in ABLATION_ROWS.items()}
+    assert has["A"] == (False, False, False) and has["B"] == (True, False, False)
+    assert has["C"] == (False, True, True) and has["D"] == (True, False, True)
+    assert has["E"] == (True, True, False) and has["F"] == has["F_sparse_to_dense"] == (True, True, True)
+    assert ABLATION_ROWS["F_sparse_to_dense"]["branch3d_interaction"] == "sparse_to_dense"
+    assert ablation_row_of(model_config()) == "F"
+
+
+def test_ablation_rows_cost_what_the_paper_says_at_480x640():
+    """Paper-convention GFLOPs of every row within 1 % of the paper's table (tracing only)."""
+    batch = example_batch(1, 480, 640, 2000)
+    for row in ABLATION_ROWS:
+        model = ToFormer(_row_config(row))
+        shapes = _shapes(model.cfg, example_batch(1, 32, 32, 32))
+        got = paper_convention_counts(lambda v, b: model.apply(v, b)["pred"], shapes, batch)["gflops"]
+        if row in PAPER_GFLOPS_480x640:
+            assert got == pytest.approx(PAPER_GFLOPS_480x640[row], rel=0.01), row
+        else:  # the 3D-interaction row: F less its two DCNv4 layers (the paper gives no figure)
+            assert 495 < got < PAPER_GFLOPS_480x640["F"], row
+
+
+def test_unknown_switch_values_are_clear_errors():
+    cfg = model_config()
+    cfg.branch3d_interaction = "pooled"
+    with pytest.raises(ValueError, match="branch3d_interaction='pooled'"):
+        _shapes(cfg, example_batch(1, 32, 32, 32))
 
 
 def test_size_not_divisible_by_16_is_a_clear_error():

@@ -1,6 +1,16 @@
 """The 3D branch: per-point features from pixels and 2D features, three EdgeConv layers
-(DGCNN, k nearest neighbours in feature space), JPP pooling of the point descriptors onto the
-half-resolution grid, two DCNv4 layers, and a projection to the 32-channel X_3d.
+(DGCNN, k nearest neighbours in feature space), then the interaction of the point descriptors
+with the half-resolution plane, giving the 32-channel X_3d:
+
+    "jpp" (dense-to-dense, the paper's model): scatter-sum onto the grid, channel softmax (every
+        cell becomes dense, empty ones uniform), two DCNv4 layers, 1x1 projections 64->64->32;
+    "sparse_to_dense" (the paper's "w/o JPP", as PointFusion / GAENet): the point descriptors
+        projected onto the plane directly, i.e. the same 1x1 projections applied per point and
+        the results summed into each point's cell; cells without a point stay zero (the paper's
+        "less than 1% of the pixels contributing").
+
+The projections have no bias, so projecting then scattering equals scattering then projecting
+the sparse grid; projecting per point does it with N instead of H/2 x W/2 positions.
 """
 
 from __future__ import annotations
@@ -82,8 +92,8 @@ class Branch3D(nn.Module):
     extras holds the neighbour indices knn_idx_1..3 (B, N, k) and the features they were
     chosen on, knn_features_1..3 (B, N, C). `knn_override`, a tuple of three
     such arrays, replaces tofjax's own kNN (parity runs feed the reference's choice).
-    cfg.use_jpp False: the summed descriptors go straight to the output projection, without the
-    channel softmax and the two DCNv4 layers (the paper's plain sparse-to-dense projection).
+    cfg.branch3d_interaction: "jpp" or "sparse_to_dense" (module docstring); the latter has no
+    DCNv4 layers (dcn5, dcn6) at all.
     """
     cfg: object
 
@@ -113,11 +123,17 @@ class Branch3D(nn.Module):
 
         desc = nn.Dense(256, use_bias=False, name="linear4.0")(jnp.concatenate(layer_outputs, -1))
         desc = nn.Dense(64, use_bias=False, name="linear4.1")(desc)               # (B, N, 64)
-        grid = scatter.jpp_pool(desc, pixels, mask, (h // 2, w // 2))             # (B, H/2, W/2, 64)
-        if cfg.use_jpp:
-            grid = jax.nn.softmax(grid, axis=-1)
-            for name in ("dcn5", "dcn6"):
-                grid = DCNv4(modulation_init=cfg.dcn_modulation_init, name=f"{name}.0")(grid)
-                grid = nn.leaky_relu(batch_norm(train, f"{name}.1")(grid), 0.2)
-        grid = conv(64, 1, "conv7.0", use_bias=False)(grid)
-        return conv(32, 1, "conv7.1", use_bias=False)(grid), extras
+        project = [conv(64, 1, "conv7.0", use_bias=False), conv(32, 1, "conv7.1", use_bias=False)]
+        cells = (h // 2, w // 2)
+        if cfg.branch3d_interaction == "sparse_to_dense":
+            # (B, N, 1, C) "images" of points: the same conv7 parameters as in "jpp".
+            per_point = project[1](project[0](desc[:, :, None, :]))[:, :, 0]       # (B, N, 32)
+            return scatter.jpp_pool(per_point, pixels, mask, cells), extras
+        if cfg.branch3d_interaction != "jpp":
+            raise ValueError(f"model.branch3d_interaction={cfg.branch3d_interaction!r}: "
+                             "use 'jpp' or 'sparse_to_dense'")
+        grid = jax.nn.softmax(scatter.jpp_pool(desc, pixels, mask, cells), axis=-1)  # (B, H/2, W/2, 64)
+        for name in ("dcn5", "dcn6"):
+            grid = DCNv4(modulation_init=cfg.dcn_modulation_init, name=f"{name}.0")(grid)
+            grid = nn.leaky_relu(batch_norm(train, f"{name}.1")(grid), 0.2)
+        return project[1](project[0](grid)), extras

@@ -32,9 +32,9 @@ class Decoder(nn.Module):
     """enc_0..enc_4 -> dict pred_init (B,H,W,1), guide (B,H,W,27), conf (B,H,W,1),
     pred_2 (B,H/2,W/2,1), pred_4 (B,H/4,W/4,1). Depths in metres.
 
-    `with_spn_heads` False drops the guidance and confidence heads (no SPN to feed).
+    The guidance and confidence heads are built in every ablation row, with or without DySPN:
+    the paper's GFLOPs for its rows without SPN count them.
     """
-    with_spn_heads: bool = True
 
     @nn.compact
     def __call__(self, enc, train: bool = False):
@@ -50,9 +50,8 @@ class Decoder(nn.Module):
         pred_init = nn.relu(conv(1, 3, "dep_dec0.0")(ConvBNReLU(64, name="dep_dec1")(u, train)))
         out = {"pred_init": pred_init,
                "pred_2": Conv3x3Head(name="conv_disp1")(ups["dec4"]),
-               "pred_4": Conv3x3Head(name="conv_disp2")(ups["dec5"])}
-        if self.with_spn_heads:
-            out["guide"] = conv(27, 3, "gd_dec0.0")(ConvBNReLU(64, name="gd_dec1")(u, train))
-            out["conf"] = jax.nn.sigmoid(
-                conv(1, 3, "cf_dec0.0")(ConvBNReLU(32, name="cf_dec1")(u, train)))
+               "pred_4": Conv3x3Head(name="conv_disp2")(ups["dec5"]),
+               "guide": conv(27, 3, "gd_dec0.0")(ConvBNReLU(64, name="gd_dec1")(u, train)),
+               "conf": jax.nn.sigmoid(
+                   conv(1, 3, "cf_dec0.0")(ConvBNReLU(32, name="cf_dec1")(u, train)))}
         return out

@@ -1,8 +1,11 @@
 """ToFormer encoder: RGB-D stem, 3D branch hook, SDC (dilated depthwise) blocks and LGFI
 (channel-wise XCA) blocks in four stages; MXCA is stage 0's XCA over `[X_2d | X_3d]`.
 
-Feature maps (NHWC): enc_0 (64, 1/1), enc_1 (96, 1/2), enc_2 (96, 1/4), enc_3 (128, 1/8),
-enc_4 (160, 1/16).
+Ablation switches (see toformer.model_config): without the 3D branch stage 0 runs on the 64
+2D channels (enc_1 then has 64); without the stage-0 LGFI stage 0 is its three SDC blocks.
+
+Feature maps (NHWC) of the full model: enc_0 (64, 1/1), enc_1 (96, 1/2), enc_2 (96, 1/4),
+enc_3 (128, 1/8), enc_4 (160, 1/16).
 """
 
 from __future__ import annotations
@@ -82,12 +85,9 @@ class LGFI(nn.Module):
 
     Reference quirk kept: the output is `input + gamma * MLP(LN(x + gamma_xca * XCA(LN(x))))`;
     the XCA-updated x feeds the MLP but is not carried into the residual.
-    `attend_channels` restricts the attention to the first channels (MXCA ablation: with 64 the
-    XCA sees only X_2d and the 3D channels bypass it); None attends over all channels.
     """
     num_heads: int = NUM_HEADS
     use_pos_emb: bool = False
-    attend_channels: int | None = None
     drop_path_rate: float = 0.0
 
     @nn.compact
@@ -98,9 +98,7 @@ class LGFI(nn.Module):
             tokens = tokens + PositionalEncodingFourier(c, name="pos_embd")(h, w)
         tokens = tokens.reshape(b, h * w, c)
         normed = nn.LayerNorm(epsilon=LN_EPS, name="norm_xca")(tokens)
-        n_att = c if self.attend_channels is None else self.attend_channels
-        attended = XCA(self.num_heads, name="xca")(normed[..., :n_att])
-        attended = jnp.pad(attended, ((0, 0), (0, 0), (0, c - n_att)))
+        attended = XCA(self.num_heads, name="xca")(normed)
         gamma_xca = self.param("gamma_xca", nn.initializers.ones, (c,))
         tokens = tokens + gamma_xca * attended
         y = nn.LayerNorm(epsilon=LN_EPS, name="norm")(tokens)
@@ -110,13 +108,14 @@ class LGFI(nn.Module):
 
 
 class Stage(nn.Module):
-    """SDC blocks with the given dilations ("0".."n-1"), then one LGFI ("n").
+    """SDC blocks with the given dilations ("0".."n-1"), then one LGFI ("n") unless `use_lgfi`
+    is False (the MXCA ablation of stage 0: the block is absent, not bypassed).
 
     `drop_path_rates` gives each of the n + 1 blocks its stochastic-depth rate.
     """
     dilations: Sequence[int]
     use_pos_emb: bool = False
-    attend_channels: int | None = None
+    use_lgfi: bool = True
     drop_path_rates: Sequence[float] | None = None
 
     @nn.compact
@@ -125,8 +124,9 @@ class Stage(nn.Module):
         rates = self.drop_path_rates or (0.0,) * (n + 1)
         for i, d in enumerate(self.dilations):
             x = DilatedConv(d, rates[i], name=str(i))(x, train)
-        lgfi = LGFI(NUM_HEADS, self.use_pos_emb, self.attend_channels, rates[n], name=str(n))
-        return lgfi(x, train)
+        if not self.use_lgfi:
+            return x
+        return LGFI(NUM_HEADS, self.use_pos_emb, rates[n], name=str(n))(x, train)
 
 
 def stage_drop_path_rates(rate: float) -> list[tuple[float, ...]]:
@@ -171,12 +171,11 @@ class Encoder(nn.Module):
             branch = Branch3D(cfg, name="branch3d_stage0")
             x3d, extras = branch(enc_0, points, point_mask, train, knn_override)
             out.update(extras, branch3d=x3d)
-            x = jnp.concatenate([s, x3d], axis=-1)
-            attend = None if cfg.use_mxca else s.shape[-1]
+            x = jnp.concatenate([s, x3d], axis=-1)                  # [X_2d | X_3d], 96
         else:
-            x, attend = s, None
+            x = s                                                  # X_2d, 64
         rates = stage_drop_path_rates(cfg.drop_path_rate)
-        feat = Stage(STAGE_DILATIONS[0], use_pos_emb=True, attend_channels=attend,
+        feat = Stage(STAGE_DILATIONS[0], use_pos_emb=True, use_lgfi=cfg.use_stage0_lgfi,
                      drop_path_rates=rates[0], name="stages.0")(x, train)
         out["enc_1"] = feat
         for i in range(1, 4):

@@ -25,14 +25,23 @@ def model_config() -> ml_collections.ConfigDict:
     cfg.knn_block_size = 0       # 0: dense (N, N) distances; >0: that many queries at a time
     cfg.max_depth = 40.0         # metres; input sparse depth is clamped to [0, max_depth]
     cfg.point_features = "reference"  # "reference" [v-240, u-320, x, y, z, r, g, b] | "scaled"
-    cfg.use_branch3d = True      # the 3D point branch (X_3d concatenated into stage 0)
-    cfg.use_jpp = True           # JPP: channel softmax + two DCNv4 layers on the pooled grid
+    # Ablation switches (rows in ABLATION_ROWS). Each False removes the named part: its
+    # parameters do not exist and its work is not done.
+    cfg.use_branch3d = True      # False: no 3D point branch; stage 0 runs on the 64 2D channels
+    # How the 3D branch's point descriptors reach the half-resolution plane (see Branch3D):
+    # "jpp": scatter-sum, channel softmax, two DCNv4 layers (dense-to-dense), 1x1 projections;
+    # "sparse_to_dense": each point's projected descriptor written into its cell, nothing else.
+    cfg.branch3d_interaction = "jpp"
     # Initial DCNv4 modulation. The reference initialises it to 0, which leaves the 3D branch
     # without gradient when training from scratch (see branch3d.DCNv4); 1/9 starts as a 3x3
     # mean. Irrelevant for converted weights.
     cfg.dcn_modulation_init = 1.0 / 9.0
-    cfg.use_mxca = True          # stage-0 XCA over [X_2d | X_3d]; False: over X_2d only
-    cfg.use_spn = True           # DySPN refinement; False: pred = pred_init
+    # False: no LGFI block in stage 0 (positional encoding, XCA, MLP); that XCA over
+    # [X_2d | X_3d] is the paper's MXCA. Stages 1-3 keep theirs.
+    cfg.use_stage0_lgfi = True
+    # False: no DySPN refinement (pred = pred_init). The decoder's guidance and confidence heads
+    # stay, as in the paper's ablation (its GFLOPs count them); they then feed nothing.
+    cfg.use_dyspn = True
     cfg.spn_iterations = 3
     # Stochastic depth over the encoder's SDC/LGFI blocks (linear 0 -> rate), training only;
     # > 0 needs a "dropout" rng in apply(). 0 = off.
@@ -40,18 +49,54 @@ def model_config() -> ml_collections.ConfigDict:
     return cfg
 
 
-# Rows A-F of the ablation, each a set of overrides of `model_config()`. The paper's table is
-# read as cumulative additions to a 2D baseline:
-#   A 2D only; B + SPN; C + 3D branch with plain projection (no JPP, no MXCA);
-#   D + JPP; E + MXCA without SPN; F the full model.
+def _row(spn: bool, mxca: bool, branch3d: bool, interaction: str = "jpp") -> dict:
+    """The switches of one ablation row, named after the paper's columns."""
+    return dict(use_branch3d=branch3d, branch3d_interaction=interaction,
+                use_stage0_lgfi=mxca, use_dyspn=spn)
+
+
+# The paper's ablation (PAPER_TABLES.md), each row a set of overrides of `model_config()`.
+# The rows are not cumulative: every row names which of SPN, MXCA and the 3D branch it has.
+#   A Base (2D RGB-D encoder-decoder); B Base + SPN; C MXCA + 3D, without SPN;
+#   D SPN + 3D, without MXCA; E SPN + MXCA, without 3D; F all of them (the paper's model);
+#   F_sparse_to_dense: F with the 3D branch's sparse-to-dense projection instead of JPP (the
+#   paper's second table, "3D branch interaction").
+# What each switch removes is pinned down by the table's GFLOPs (see README, "Ablation rows").
 ABLATION_ROWS = {
-    "A": dict(use_branch3d=False, use_jpp=False, use_mxca=False, use_spn=False),
-    "B": dict(use_branch3d=False, use_jpp=False, use_mxca=False, use_spn=True),
-    "C": dict(use_branch3d=True, use_jpp=False, use_mxca=False, use_spn=True),
-    "D": dict(use_branch3d=True, use_jpp=True, use_mxca=False, use_spn=True),
-    "E": dict(use_branch3d=True, use_jpp=True, use_mxca=True, use_spn=False),
-    "F": dict(use_branch3d=True, use_jpp=True, use_mxca=True, use_spn=True),
+    "A": _row(spn=False, mxca=False, branch3d=False),
+    "B": _row(spn=True, mxca=False, branch3d=False),
+    "C": _row(spn=False, mxca=True, branch3d=True),
+    "D": _row(spn=True, mxca=False, branch3d=True),
+    "E": _row(spn=True, mxca=True, branch3d=False),
+    "F": _row(spn=True, mxca=True, branch3d=True),
+    "F_sparse_to_dense": _row(spn=True, mxca=True, branch3d=True, interaction="sparse_to_dense"),
 }
+
+BRANCH3D_INTERACTIONS = ("jpp", "sparse_to_dense")
+
+# The paper's figures (PAPER_TABLES.md): GFLOPs of each row at 640x480 (none for the
+# 3D-interaction row) and the parameter count of its model, F.
+PAPER_GFLOPS_480x640 = {"A": 417.73, "B": 429.82, "C": 495.40, "D": 483.90, "E": 440.52, "F": 507.49}
+PAPER_PARAMETERS = 7_610_537
+
+
+def ablation_row_of(cfg) -> str | None:
+    """The name of the ABLATION_ROWS row whose switches `cfg` (a model config) has, or None."""
+    for name, switches in ABLATION_ROWS.items():
+        if all(cfg.get(key) == value for key, value in switches.items()):
+            return name
+    return None
+
+
+def check_switches(cfg) -> None:
+    """ValueError (one line) for a switch value the model does not know, before anything is built."""
+    for name in ("use_branch3d", "use_stage0_lgfi", "use_dyspn"):
+        if not isinstance(cfg[name], bool):
+            raise ValueError(f"model.{name}={cfg[name]!r}: must be True or False")
+    if cfg.branch3d_interaction not in BRANCH3D_INTERACTIONS:
+        raise ValueError(f"model.branch3d_interaction={cfg.branch3d_interaction!r}: use one of "
+                         f"{', '.join(map(repr, BRANCH3D_INTERACTIONS))}")
+
 
 INTERMEDIATES = ("enc_0", "enc_1", "enc_2", "enc_3", "enc_4", "branch3d", "pred_init",
                  "pred_2", "pred_4", "guide", "conf", "knn_idx_1", "knn_idx_2", "knn_idx_3",
@@ -95,7 +140,8 @@ class ToFormer(nn.Module):
     __call__(batch, train, return_intermediates, knn_override) with batch keys rgb (B,H,W,3),
     sparse_depth (B,H,W,1), points (B,N,8), point_mask (B,N) (see `tofjax/__init__.py`)
     returns pred, pred_init (B,H,W,1), pred_2 (B,H/2,W/2,1), pred_4 (B,H/4,W/4,1), and with
-    return_intermediates a dict "intermediates" of the INTERMEDIATES present.
+    return_intermediates a dict "intermediates" of the INTERMEDIATES present. Depths in metres.
+    Without DySPN, pred is pred_init and the guide / conf heads feed only the intermediates.
     """
     cfg: ml_collections.ConfigDict
 
@@ -105,11 +151,12 @@ class ToFormer(nn.Module):
         cfg = self.cfg
         rgb = batch["rgb"]
         check_input_size(rgb.shape[1], rgb.shape[2])
+        check_switches(cfg)
         sparse = jnp.clip(batch["sparse_depth"], 0.0, cfg.max_depth)
         enc = Encoder(cfg, name="encoder")(rgb, sparse, batch.get("points"),
                                            batch.get("point_mask"), train, knn_override)
-        dec = Decoder(with_spn_heads=cfg.use_spn, name="decoder")(enc, train)
-        if cfg.use_spn:
+        dec = Decoder(name="decoder")(enc, train)
+        if cfg.use_dyspn:
             pred = DySPN(cfg.spn_iterations, name="dyspn")(
                 dec["pred_init"], dec["guide"], dec["conf"], sparse)
         else:
