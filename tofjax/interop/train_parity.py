@@ -128,6 +128,15 @@ def _scaled_error(ours: np.ndarray, ref: np.ndarray) -> float:
     return diff / scale if scale > 0 else diff
 
 
+def _unmatched(kind: str, name: str, ours, ref: np.ndarray) -> Row | None:
+    """A failing row when tofjax has no such tensor or another shape; None when comparable."""
+    if ours is None:
+        return Row(kind, name, np.inf, 0.0, False, "no such tofjax tensor")
+    if ours.shape != ref.shape:
+        return Row(kind, name, np.inf, 0.0, False, f"shape {ours.shape} vs {ref.shape}")
+    return None
+
+
 def judge(ts: dict, ref64: dict | None, loss: float, grads: dict, stats: dict, params: dict
           ) -> list[Row]:
     """Apply the acceptance rule of the module docstring. Torch names whose tensor is shared
@@ -152,13 +161,9 @@ def judge(ts: dict, ref64: dict | None, loss: float, grads: dict, stats: dict, p
         name = key[len("grad/"):]
         if name in unused:
             continue
-        g = ours_for(name, grads)
-        if g is None:
-            rows.append(Row("grad", name, np.inf, 0.0, False, "no such tofjax parameter"))
-            continue
-        ref = truth[key].astype(np.float64)
-        if g.shape != ref.shape:
-            rows.append(Row("grad", name, np.inf, 0.0, False, f"shape {g.shape} vs {ref.shape}"))
+        g, ref = ours_for(name, grads), truth[key].astype(np.float64)
+        if (bad := _unmatched("grad", name, g, ref)) is not None:
+            rows.append(bad)
             continue
         if name in zero:
             err = float(np.abs(g).max(initial=0.0))
@@ -170,7 +175,7 @@ def judge(ts: dict, ref64: dict | None, loss: float, grads: dict, stats: dict, p
         err = _scaled_error(g, ref)
         rows.append(Row("grad", name, err, tol, err <= tol, f"reference's own float32 error {noise:.1e}"))
 
-        # AdamW: p1 within 1e-6, except where the float64 gradient is within float32 noise of 0.
+        # AdamW: p1 within 1e-6, except where the gradient's sign is not determined (below).
         p_ref = ts.get(f"adamw_step1/{name}")
         p_ours = ours_for(name, params)
         if p_ref is None or p_ours is None:
@@ -192,11 +197,10 @@ def judge(ts: dict, ref64: dict | None, loss: float, grads: dict, stats: dict, p
         name = key[len("bn_running/"):]
         if is_known_unused(name, ts_names):  # decoder.dec2 never runs: nothing to compare
             continue
-        ours = ours_for(name, stats)
-        if ours is None:
-            rows.append(Row("bn", name, np.inf, 0.0, False, "no such tofjax statistic"))
+        ours, ref = ours_for(name, stats), truth[key].astype(np.float64)
+        if (bad := _unmatched("bn", name, ours, ref)) is not None:
+            rows.append(bad)
             continue
-        ref = truth[key].astype(np.float64)
         noise = _scaled_error(ts[key], ref) if ref64 is not None else 0.0
         tol = max(4.0 * noise, BN_FLOOR)
         err = _scaled_error(ours, ref)
