@@ -154,6 +154,12 @@ def read_config(manager: ocp.CheckpointManager, step: int) -> dict:
     return saved
 
 
+def has_data_position(step_dir: str) -> bool:
+    """Whether `step_dir` holds this process's data-iterator state (same process count)."""
+    name = f"process_{jax.process_index()}-of-{jax.process_count()}.json"
+    return os.path.isfile(os.path.join(step_dir, "dataset", name))
+
+
 def restore(manager: ocp.CheckpointManager, step: int | None, target_state: Any,
             data_iterator: Any = None, config: ml_collections.ConfigDict | None = None) -> tuple[Any, int]:
     """Restore `step` (None = latest) into the structure and shardings of `target_state`.
@@ -174,7 +180,9 @@ def restore(manager: ocp.CheckpointManager, step: int | None, target_state: Any,
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target_state)  # arrays or ShapeDtypeStructs
     items = {"state": ocp.args.StandardRestore(abstract)}
     # A converted reference checkpoint has no data position: training then starts the data afresh.
-    if data_iterator is not None and os.path.isdir(os.path.join(where, "dataset")):
+    # One written by another number of processes has no file for this process: the caller
+    # positions the data from the step instead (the data order does not depend on the count).
+    if data_iterator is not None and has_data_position(where):
         items["dataset"] = grain.checkpoint.CheckpointRestore(data_iterator)
     try:
         restored = manager.restore(step, args=ocp.args.Composite(**items))

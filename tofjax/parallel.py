@@ -1,9 +1,13 @@
-"""Data parallelism over all local devices with a 1-D jax.sharding Mesh named "data".
+"""Data parallelism over every device of every process with a 1-D jax.sharding Mesh "data".
 
 The batch is split along its first axis (NamedSharding(mesh, P("data"))), parameters and
 optimiser state are replicated (P()). Under jax.jit the program is written for the global batch
 and XLA inserts the collectives, so a batch-norm mean computed over axis 0 *is* the mean over all
 devices' samples (what torch's SyncBatchNorm would give), and the loss/gradients are global.
+
+Several processes (JAX's multi-controller runtime, `initialize`): each loads only its slice of
+the global batch (tofjax.data.pipeline orders data globally) and `shard_batch` assembles the
+global array from the process-local parts; the mesh spans all processes' devices.
 """
 
 from __future__ import annotations
@@ -11,6 +15,47 @@ from __future__ import annotations
 import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec as P
+
+
+def initialize(coordinator_address: str | None = None, num_processes: int | None = None,
+               process_id: int | None = None) -> None:
+    """Join a multi-process run (jax.distributed). With no arguments, JAX detects the cluster
+    itself where it can (TPU pod slices, SLURM, ...); on CPU the collectives use gloo.
+
+    Must run before anything touches a device. A single process without a cluster: no-op.
+    """
+    given = [v is not None for v in (coordinator_address, num_processes, process_id)]
+    if any(given) and not all(given):
+        raise ValueError("--coordinator_address, --num_processes and --process_id go together")
+    if not any(given) and not _cluster_detected():
+        return
+    if jax.config.jax_platforms in (None, "", "cpu") or str(jax.config.jax_platforms).startswith("cpu"):
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if all(given):
+        jax.distributed.initialize(coordinator_address, int(num_processes), int(process_id))
+    else:
+        jax.distributed.initialize()
+
+
+def _cluster_detected() -> bool:
+    """True where jax.distributed.initialize() can find the cluster by itself."""
+    import os
+
+    return any(k in os.environ for k in ("SLURM_JOB_ID", "TPU_WORKER_HOSTNAMES", "MEGASCALE_COORDINATOR_ADDRESS",
+                                          "OMPI_COMM_WORLD_SIZE", "JAX_COORDINATOR_ADDRESS"))
+
+
+def is_primary() -> bool:
+    """Process 0 writes logs, progress bars, reports and TensorBoard."""
+    return jax.process_index() == 0
+
+
+def local_batch_size(global_batch: int) -> int:
+    """This process's share of a global batch (every process loads the same number)."""
+    p = jax.process_count()
+    if global_batch % p:
+        raise ValueError(f"config.batch_size={global_batch} is not divisible by the {p} processes")
+    return global_batch // p
 
 
 def make_mesh() -> jax.sharding.Mesh:
@@ -29,17 +74,33 @@ def batch_sharding(mesh) -> NamedSharding:
 
 
 def replicate(tree, mesh):
-    """Put every leaf of `tree` on all devices of `mesh`."""
-    return jax.device_put(tree, replicated(mesh))
+    """Put every leaf of `tree` (the same values in every process) on all devices of `mesh`."""
+    sharding = replicated(mesh)
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+    host = jax.device_get(tree)
+    return jax.tree.map(lambda x: jax.make_array_from_callback(np.shape(x), sharding,
+                                                               lambda idx, x=x: np.asarray(x)[idx]), host)
 
 
 def shard_batch(batch: dict, mesh) -> dict:
-    """Split a host batch (numpy dict, leading axis B) across the mesh; B must divide evenly."""
-    n = mesh.devices.size
+    """This process's part of the global batch (numpy dict, leading axis B_local) -> global
+    arrays split over the mesh; B_local must split evenly over this process's devices."""
+    n = len(mesh.local_devices)
     b = len(next(iter(batch.values())))
     if b % n:
         raise ValueError(f"batch of {b} samples cannot be split over {n} devices")
-    return jax.device_put({k: np.asarray(v) for k, v in batch.items()}, batch_sharding(mesh))
+    sharding = batch_sharding(mesh)
+    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in batch.items()}
+
+
+def fetch(tree):
+    """Replicated (or fully addressable) device values -> host numpy, in every process."""
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return np.asarray(x.addressable_data(0))
+        return np.asarray(x)
+    return jax.tree.map(one, tree)
 
 
 def pad_batch(batch: dict, multiple: int, size: int = 0) -> tuple[dict, np.ndarray]:

@@ -220,6 +220,7 @@ def validate_config(config) -> None:
     n = jax.device_count()
     if config.batch_size % n:
         raise ValueError(f"config.batch_size={config.batch_size} is not divisible by the {n} devices")
+    parallel.local_batch_size(config.batch_size)  # and by the processes
     if config.on_nonfinite not in ("skip", "stop"):
         raise ValueError(f"config.on_nonfinite={config.on_nonfinite!r}: use 'skip' or 'stop'")
     if config.model.max_depth != config.loss.max_depth:
@@ -260,19 +261,28 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
     spe = resolve_steps_per_epoch(config)
     total = config.num_train_steps if config.num_train_steps > 0 else config.num_epochs * spe
 
-    train_ds = loader_fn(config.data.root, config.data.train_split, batch_size=config.batch_size,
+    def make_train_loader(start_batch: int = 0):
+        extra = {"start_batch": start_batch} if start_batch else {}
+        return loader_fn(config.data.root, config.data.train_split,
+                         batch_size=parallel.local_batch_size(config.batch_size),
                          num_points=config.data.num_points, seed=config.seed, train=True,
                          input_mode=config.data.input_mode,
                          visual_keep_fraction=config.data.visual_keep_fraction, num_epochs=None,
                          worker_count=config.data.worker_count, drop_remainder=True,
-                         **data_source_kwargs(config))
-    data_it = iter(train_ds)
+                         **data_source_kwargs(config), **extra)
+
+    data_it = iter(make_train_loader())
     key = jax.random.PRNGKey(config.seed)
     init_key, dropout_base = jax.random.split(key)
     start = 0
     if latest is not None:  # resume: restore into the abstract state, no init compile needed
         state, start = checkpointing.restore(manager, latest, abstract_train_state(config, model, spe, mesh),
                                              data_it, config)
+        step_dir = os.path.join(str(manager.directory), str(latest))
+        if os.path.isdir(os.path.join(step_dir, "dataset")) and not checkpointing.has_data_position(step_dir):
+            # Written by another number of processes: the global data order is the same, so the
+            # position follows from the step.
+            data_it = iter(make_train_loader(start_batch=start))
         log.info("resumed %s at step %d", workdir, start)
     else:
         state = parallel.replicate(create_train_state(init_key, config, model, spe), mesh)
@@ -281,16 +291,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
     ckpt_every = config.checkpoint_every_steps if config.checkpoint_every_steps > 0 else spe
     sched = [tuple(r) for r in config.loss.scale_weights]
     skipped = 0
-    with MetricWriter(workdir, "train", resume_step=start) as train_log, \
-            MetricWriter(workdir, "val", resume_step=start) as val_log:
-        bar = tqdm(range(start, total), initial=start, total=total, desc="train", disable=not progress)
+    primary = parallel.is_primary()  # logs and progress bars from process 0 only
+    writer = MetricWriter if primary else _NoMetrics
+    with writer(workdir, "train", resume_step=start) as train_log, \
+            writer(workdir, "val", resume_step=start) as val_log:
+        bar = tqdm(range(start, total), initial=start, total=total, desc="train",
+                   disable=not (progress and primary))
         for step in bar:
             epoch = step // spe
             scale_weights = losses.scale_weights_for_epoch(epoch, sched)
             weights = jnp.asarray(scale_weights, jnp.float32)
             batch = parallel.shard_batch(next(data_it), mesh)
             state, m = p_train(state, batch, weights, jax.random.fold_in(dropout_base, step))
-            m = jax.device_get(m)  # a sync per step: non-finite steps are caught as they happen
+            m = parallel.fetch(m)  # a sync per step: non-finite steps are caught as they happen
             if not bool(m["finite"]):
                 skipped += 1
                 msg = f"step {step + 1}: non-finite loss {float(m['loss'])} or gradient"
@@ -320,6 +333,22 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
     manager.wait_until_finished()
     manager.close()
     return state
+
+
+class _NoMetrics:
+    """MetricWriter's interface, writing nothing (processes other than 0)."""
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def write_scalars(self, step, scalars):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
 
 
 def _protocol_of(config) -> str:

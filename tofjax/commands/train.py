@@ -1,9 +1,15 @@
-"""`tofjax train --config C --workdir W [--config.x=...]`: train, resuming W if it has checkpoints."""
+"""`tofjax train --config C --workdir W [--config.x=...]`: train, resuming W if it has checkpoints.
+
+Several processes: the same command in each with `--coordinator_address HOST:PORT
+--num_processes P --process_id I` (or none of them where JAX detects the cluster); see
+docs/SCALING.md.
+"""
 
 from __future__ import annotations
 
 import logging
 
+from tofjax.commands import distributed
 from tofjax.commands.common import one_line_errors, parse, require
 
 
@@ -12,6 +18,7 @@ def _define(fv):
 
     flags.DEFINE_string("workdir", None, "run folder: checkpoints, logs, TensorBoard", flag_values=fv)
     flags.DEFINE_bool("progress", True, "show a progress bar", flag_values=fv)
+    distributed.define_flags(fv)
 
 
 @one_line_errors("tofjax train")
@@ -19,6 +26,7 @@ def main(argv: list[str]) -> int:
     fv = parse("tofjax train", argv, _define, with_config=True)
     require(fv, "workdir")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    distributed.initialize(fv)
     from tofjax import train
 
     config = fv.config

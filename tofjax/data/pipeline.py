@@ -113,29 +113,43 @@ def keep_visual(tof: np.ndarray, visual: np.ndarray, fraction: float, rng: np.ra
 
 
 class ProcessRecord:
-    """Picklable per-index transform: global index -> one sample dict (see module doc)."""
+    """Picklable per-index transform: this process's stream index -> one sample dict.
+
+    The data order is global and independent of the process count: global sample g of the
+    stream is record perm_epoch[g % n] (train: a fresh permutation per epoch; else in order),
+    global batch t holds samples [t G, (t + 1) G), and process p of P reads its slice
+    [t G + p L, t G + (p + 1) L) with L = G / P. So P processes see, together, exactly the
+    batches one process would, and a run may resume with another process count.
+    """
 
     def __init__(self, source, *, num_points: int, seed: int, train: bool, visual_keep_fraction: float,
-                 augment_cfg: AugmentConfig | None, records: np.ndarray):
+                 augment_cfg: AugmentConfig | None, local_batch: int = 1, process_index: int = 0,
+                 process_count: int = 1):
         self.source, self.num_points, self.seed, self.train = source, num_points, int(seed), train
         if not 0.0 <= float(visual_keep_fraction) <= 1.0:
             raise DataError(f"visual_keep_fraction: must be in [0, 1], got {visual_keep_fraction}")
         self.visual_keep_fraction = float(visual_keep_fraction)
         self.augment_cfg = augment_cfg or AugmentConfig()
-        self.records = np.asarray(records, np.int64)   # this shard's record indices
+        self.n = len(source)
+        self.local_batch, self.process_index, self.process_count = (
+            int(local_batch), int(process_index), int(process_count))
         self._perm = (None, None)
 
+    def global_index(self, index: int) -> int:
+        """This process's stream index -> the global stream index."""
+        step, r = divmod(int(index), self.local_batch)
+        return (step * self.process_count + self.process_index) * self.local_batch + r
+
     def record_for(self, index: int) -> tuple[int, int]:
-        """(record, epoch) of a global index."""
-        n = len(self.records)
-        epoch, pos = divmod(int(index), n)
+        """(record, epoch) of this process's stream index."""
+        epoch, pos = divmod(self.global_index(index), self.n)
         if self.train:
             cached = self._perm   # one read: reader threads may replace it concurrently
             if cached[0] != epoch:
-                cached = (epoch, np.random.default_rng([self.seed, epoch, 11]).permutation(n))
+                cached = (epoch, np.random.default_rng([self.seed, epoch, 11]).permutation(self.n))
                 self._perm = cached
             pos = int(cached[1][pos])
-        return int(self.records[pos]), epoch
+        return int(pos), epoch
 
     def __call__(self, index: int, _element=None) -> dict:
         record, epoch = self.record_for(index)
@@ -165,22 +179,40 @@ def make_dataset(source, *, batch_size: int, num_points: int = 2000, seed: int =
                  visual_keep_fraction: float = 1.0, num_epochs: int | None = None, worker_count: int = 0,
                  drop_remainder: bool | None = None, shard_index: int | None = None,
                  shard_count: int | None = None, augment_cfg: AugmentConfig | None = None,
-                 read_threads: int = 2) -> grain.IterDataset:
-    """grain IterDataset of batch dicts from any source with __len__ and load(i)."""
+                 read_threads: int = 2, start_batch: int = 0) -> grain.IterDataset:
+    """grain IterDataset of this process's batches from any source with __len__ and load(i).
+
+    batch_size is the per-process batch L (the global batch is L x shard_count); shard_index /
+    shard_count default to jax.process_index() / jax.process_count(). See ProcessRecord for
+    the order, which does not depend on the process count. start_batch skips that many global
+    batches (resuming a run written by another number of processes).
+    """
     if len(source) == 0:
         raise DataError("dataset: the split has no records")
     index, count = _shard(shard_index, shard_count)
-    n = len(source) // count * count   # equal shards: every process runs the same number of steps
-    records = np.arange(n)[index::count]
-    if len(records) == 0:
-        raise DataError(f"dataset: {len(source)} records cannot feed {count} processes")
+    drop = train if drop_remainder is None else drop_remainder
     fn = ProcessRecord(source, num_points=num_points, seed=seed, train=train,
-                       visual_keep_fraction=visual_keep_fraction, augment_cfg=augment_cfg, records=records)
-    ds = grain.MapDataset.range(len(records)).repeat(num_epochs).map_with_index(fn)
+                       visual_keep_fraction=visual_keep_fraction, augment_cfg=augment_cfg,
+                       local_batch=batch_size, process_index=index, process_count=count)
+    global_batch = batch_size * count
+    if num_epochs is None:
+        ds = grain.MapDataset.range(len(source)).repeat(None)
+    else:
+        total = len(source) * int(num_epochs)
+        full, rest = divmod(total, global_batch)
+        # This process's share of the last, short global batch (kept unless dropping remainders).
+        tail = 0 if drop else min(max(rest - index * batch_size, 0), batch_size)
+        ds = grain.MapDataset.range(full * batch_size + tail)
+        if count > 1 and not drop and rest:
+            raise DataError(f"dataset: {total} samples do not fill the last global batch of "
+                            f"{global_batch} on {count} processes (pad the split or drop the remainder)")
+    ds = ds.map_with_index(fn)
+    if start_batch:
+        ds = ds[int(start_batch) * batch_size:]
     ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=2 * batch_size))
     if worker_count > 0:
         ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=worker_count, per_worker_buffer_size=2))
-    return ds.batch(batch_size, drop_remainder=train if drop_remainder is None else drop_remainder)
+    return ds.batch(batch_size, drop_remainder=drop)
 
 
 def make_loader(root: str, split: str, *, batch_size: int, num_points: int = 2000, seed: int = 0,
