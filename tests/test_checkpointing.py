@@ -83,3 +83,41 @@ def test_checkpoint_from_another_config_is_refused(tmp_path):
     with pytest.raises(checkpointing.CheckpointError, match=r"model.knn_k=20.*model.knn_k=10"):
         train.train_and_evaluate(other, str(tmp_path), model=TinyNet(), progress=False,
                                  loader_fn=loader_fn_for(records))
+
+
+def test_resume_with_changed_fields_is_refused_unless_allowed(tmp_path, capsys):
+    records = make_records(8, 16, 24, 8)
+    run = lambda steps, allow=False, **o: train.train_and_evaluate(  # noqa: E731
+        tiny_config(num_train_steps=steps, **o), str(tmp_path), model=TinyNet(), progress=False,
+        loader_fn=loader_fn_for(records), allow_config_change=allow)
+    run(1)
+    with pytest.raises(checkpointing.CheckpointError, match=r"optim.learning_rate, seed.*--allow_config_change"):
+        run(2, **{"optim.learning_rate": 0.02, "seed": 5})
+    err = capsys.readouterr().err.splitlines()
+    assert "  optim.learning_rate: 0.01 -> 0.02" in err and "  seed: 0 -> 5" in err
+    assert sorted(os.listdir(tmp_path / "checkpoints")) == ["1"]        # refused before any step
+    # Fields that cannot change the numbers pass without a word: more steps, other log/save rates.
+    run(2, log_every_steps=2, checkpoint_every_steps=5)
+    assert "->" not in capsys.readouterr().err
+    state = run(3, allow=True, **{"loss.l2_weight": 0.5})
+    assert "  loss.l2_weight: 1.0 -> 0.5" in capsys.readouterr().err.splitlines() and int(state.step) == 3
+
+
+def test_corrupt_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, caplog):
+    records = make_records(8, 16, 24, 8)
+    run = lambda steps: train.train_and_evaluate(  # noqa: E731
+        tiny_config(num_train_steps=steps, checkpoint_every_steps=1, keep_checkpoints=3), str(tmp_path),
+        model=TinyNet(), progress=False, loader_fn=loader_fn_for(records))
+    run(2)
+    for root, _, files in os.walk(tmp_path / "checkpoints" / "2" / "state"):
+        for name in files:
+            with open(os.path.join(root, name), "wb") as f:
+                f.write(b"garbage")
+    with caplog.at_level("WARNING", logger="tofjax.train"):
+        state = run(3)
+    warning = " ".join(r.getMessage() for r in caplog.records if r.levelname == "WARNING")
+    assert os.path.join("checkpoints", "2") in warning and "step 1" in warning and "2.corrupt" in warning
+    assert int(state.step) == 3
+    assert sorted(os.listdir(tmp_path / "checkpoints")) == ["1", "2", "2.corrupt", "3"]
+    from tofjax.logging_utils import read_jsonl
+    assert [r["step"] for r in read_jsonl(os.path.join(tmp_path, "train.jsonl"))] == [1, 2, 3]

@@ -4,6 +4,7 @@ convert, bench smoke tests and the one-line errors for bad input."""
 
 import json
 import os
+import re
 import shutil
 
 import cv2
@@ -108,3 +109,237 @@ def test_bad_inputs_are_one_line_errors(demo_dir, tmp_path, capsys):
         for name in files:
             open(os.path.join(root, name), "wb").write(b"garbage")
     assert "corrupt" in err(eval_cmd.main, ["--workdir", broken, "--max_batches", "1"])
+
+
+# -- issue 9: what a new user hit ------------------------------------------------------------
+
+def _one_error(capsys, prog):
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    errors = [ln for ln in err if ln.startswith(f"{prog}: error: ")]
+    assert len(errors) == 1 and not any("Traceback" in ln for ln in err), err
+    return errors[0]
+
+
+def _test_frame(demo_dir):
+    entry = json.load(open(os.path.join(demo_dir, "data", "split.json")))["test"][0]
+    return (os.path.join(demo_dir, "data", entry["rgb_name"]), os.path.join(demo_dir, "data", entry["guide_name"]))
+
+
+def test_predict_refuses_what_it_cannot_write_before_inference(demo_dir, tmp_path, capsys):
+    rgb, sparse = _test_frame(demo_dir)
+    base = ["--workdir", os.path.join(demo_dir, "run"), "--rgb", rgb, "--sparse", sparse]
+    good_k = ["--intrinsics", "40.2,40.2,24.3,18.8"]
+    for out in ("depth.jpg", "depth"):  # 8-bit JPEG saturates at 255 mm; no extension: cv2 raised
+        assert predict.main(base + good_k + ["--out", str(tmp_path / out)]) == 2
+        assert ".png" in _one_error(capsys, "tofjax predict")
+    for k in ("nan,40.2,24.3,18.8", "0,40.2,24.3,18.8", "40.2,-1,24.3,18.8"):  # all-zero depth before
+        assert predict.main(base + ["--intrinsics", k, "--out", str(tmp_path / "d.png")]) == 2
+        assert "--intrinsics" in _one_error(capsys, "tofjax predict")
+    assert os.listdir(tmp_path) == []  # nothing written
+
+
+def test_predict_warns_about_far_sparse_and_pads_other_sizes(demo_dir, tmp_path, capsys):
+    rgb, _ = _test_frame(demo_dir)
+    run = ["--workdir", os.path.join(demo_dir, "run"), "--intrinsics", "40.2,40.2,24.3,18.8"]
+    # 24x40 is no multiple of 16: refused without --fit, padded to 32x48 and cropped back with it.
+    small_rgb, far = str(tmp_path / "small.png"), str(tmp_path / "far.png")
+    cv2.imwrite(small_rgb, cv2.imread(rgb)[:24, :40])
+    depth = np.zeros((24, 40), np.uint16)
+    depth[5, 5:10] = 50_000  # 50 m, beyond the model's 40 m
+    depth[10, 10:13] = 2_000
+    cv2.imwrite(far, depth)
+    argv = run + ["--rgb", small_rgb, "--sparse", far, "--out", str(tmp_path / "b.png")]
+    assert predict.main(argv) == 2
+    assert "--fit" in _one_error(capsys, "tofjax predict")
+    assert predict.main(argv + ["--fit", "pad"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: " in err and "5 of 8 sparse pixels are beyond max depth 40 m" in err
+    assert cv2.imread(str(tmp_path / "b.png"), cv2.IMREAD_UNCHANGED).shape == (24, 40)
+
+
+def test_predict_empty_sparse_warning_names_the_count(demo_dir, tmp_path, capsys):
+    rgb, _ = _test_frame(demo_dir)
+    empty = str(tmp_path / "empty.png")
+    cv2.imwrite(empty, np.zeros((32, 48), np.uint16))
+    assert predict.main(["--workdir", os.path.join(demo_dir, "run"), "--intrinsics", "40.2,40.2,24.3,18.8",
+                         "--rgb", rgb, "--sparse", empty, "--out", str(tmp_path / "a.png")]) == 0
+    assert "no valid sparse depth pixel" in capsys.readouterr().err
+
+
+def test_predict_folders_batched_equals_one_by_one(demo_dir, tmp_path, capsys):
+    data, run = os.path.join(demo_dir, "data"), os.path.join(demo_dir, "run")
+    seqs = sorted(d for d in os.listdir(data) if os.path.isdir(os.path.join(data, d)))
+    for bs, out in ((2, "b2"), (1, "b1")):
+        assert predict.main(["--workdir", run, "--input", data, "--out", str(tmp_path / out),
+                             "--batch_size", str(bs), "--progress=false"]) == 0
+    names = sorted(os.listdir(os.path.join(data, seqs[0], "color")))
+    for seq in seqs:
+        assert sorted(os.listdir(tmp_path / "b2" / seq / "depth")) == names
+        assert sorted(os.listdir(tmp_path / "b2" / seq / "preview")) == names
+        for n in names:
+            a = cv2.imread(str(tmp_path / "b2" / seq / "depth" / n), cv2.IMREAD_UNCHANGED)
+            b = cv2.imread(str(tmp_path / "b1" / seq / "depth" / n), cv2.IMREAD_UNCHANGED)
+            assert a.dtype == np.uint16 and a.shape == (32, 48)
+            assert np.abs(a.astype(int) - b).max() <= 2  # mm: batching changes nothing but rounding
+    # One sequence folder on its own works too, with the root's intrinsics.json.
+    assert predict.main(["--workdir", run, "--input", os.path.join(data, seqs[0]), "--out",
+                         str(tmp_path / "one"), "--batch_size", "1", "--progress=false"]) == 0
+    assert sorted(os.listdir(tmp_path / "one" / "depth")) == names
+
+
+def _tiny_eval(demo_dir, tmp_path, data_root, *extra):
+    return eval_cmd.main(["--workdir", os.path.join(demo_dir, "run"), "--data_root", data_root,
+                          "--max_batches", "1", "--num_panels", "0", "--baselines", "none",
+                          "--out", str(tmp_path / "report"), "--progress=false", *extra])
+
+
+def test_eval_runs_at_any_multiple_of_16(demo_dir, tiny_dataset, tmp_path):
+    # The demo run trained at 32x48; the tiny dataset is 48x64.
+    assert _tiny_eval(demo_dir, tmp_path, tiny_dataset) == 0
+    res = json.load(open(tmp_path / "report" / "test_tof" / "metrics.json"))
+    assert np.isfinite(res["results"]["model"]["metrics"]["rmse"])
+
+
+def test_eval_fit_pad_for_other_sizes(demo_dir, tmp_path, capsys):
+    from tofjax.data import make_data
+
+    odd = str(tmp_path / "odd")   # 40x56: padded to 48x64
+    assert make_data.main(["--out", odd, "--sequences", "2", "--frames", "1", "--height", "40",
+                           "--width", "56", "--quiet"]) == 0
+    assert _tiny_eval(demo_dir, tmp_path, odd) == 2
+    assert "--fit crop" in _one_error(capsys, "tofjax eval")
+    assert _tiny_eval(demo_dir, tmp_path, odd, "--fit", "pad") == 0
+
+
+def test_eval_all_skips_protocols_without_inputs(demo_dir, tiny_dataset, tmp_path, capsys):
+    tof_only = str(tmp_path / "tof_only")
+    shutil.copytree(tiny_dataset, tof_only)
+    for seq in os.listdir(tof_only):
+        shutil.rmtree(os.path.join(tof_only, seq, "sparse_visual"), ignore_errors=True)
+    assert _tiny_eval(demo_dir, tmp_path, tof_only, "--protocol", "all") == 0
+    captured = capsys.readouterr()
+    assert "skipped tof_visual, slam50, slam20, slam0" in captured.err and "sparse_visual" in captured.err
+    assert "| model |" in captured.out
+    assert sorted(os.listdir(tmp_path / "report")) == ["test_tof"]
+    # Asked for by name, a protocol without inputs is an error, before anything is evaluated.
+    assert _tiny_eval(demo_dir, tmp_path, tof_only, "--protocol", "tof_visual") == 2
+    assert "sparse_visual" in _one_error(capsys, "tofjax eval")
+
+
+def test_train_help_and_print_config(capsys):
+    cfg = os.path.join(REPO, "experiments", "configs", "synthetic_demo.py")
+    assert train_cmd.main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "--workdir" in out and "--allow_config_change" in out and "--config FILE --help" in out
+    assert train_cmd.main(["--config", cfg, "--help"]) == 0
+    assert "--config.optim.learning_rate=0.0005" in capsys.readouterr().out
+    assert train_cmd.main(["--config", cfg, "--config.optim.learning_rate=0.25", "--print-config"]) == 0
+    out = capsys.readouterr().out
+    assert "optim.learning_rate=0.25" in out.splitlines() and "data.height=64" in out.splitlines()
+
+
+def test_resume_with_another_learning_rate_is_refused(demo_dir, capsys):
+    cfg = os.path.join(REPO, "experiments", "configs", "synthetic_demo.py")
+    run = os.path.join(demo_dir, "run")
+    before = sorted(os.listdir(os.path.join(run, "checkpoints")))
+    argv = ["--config", cfg, "--workdir", run, "--config.optim.learning_rate=0.125", "--progress=false"] + TINY
+    assert train_cmd.main(argv) == 2
+    captured = capsys.readouterr()
+    assert "  optim.learning_rate: 0.0005 -> 0.125" in captured.err.splitlines()
+    errors = [ln for ln in captured.err.splitlines() if "error:" in ln]
+    assert len(errors) == 1 and "--allow_config_change" in errors[0]
+    assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == before
+
+
+COMMAND_ARGS = {  # a valid-looking command line per subcommand (parity keeps its own parser)
+    "make-data": ["--out", "x"], "show-sample": ["x", "--out", "y.png"], "gt": ["--simulate", "hall"],
+    "train": ["--config", os.path.join(REPO, "experiments", "configs", "synthetic_demo.py")],
+    "eval": ["--workdir", "w"], "predict": ["--workdir", "w"], "convert": ["--torch", "t.npz"],
+    "bench": [], "demo": [],
+}
+
+
+@pytest.mark.parametrize("name", sorted(COMMAND_ARGS))
+def test_one_flag_convention_and_error_prefix(name, capsys):
+    from tofjax.cli import main as cli
+
+    assert cli([name, *COMMAND_ARGS[name], "--no-such-flag", "1"]) == 2
+    assert "no_such_flag" in _one_error(capsys, f"tofjax {name}")
+    assert cli([name, "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: tofjax {name}") and "hyphens or underscores" in out
+
+
+def test_hyphenated_and_underscored_flags_are_the_same(tmp_path):
+    from tofjax.cli import main as cli
+
+    common = ["--sequences", "2", "--frames", "1", "--height", "16", "--width", "16", "--quiet"]
+    assert cli(["make-data", "--out", str(tmp_path / "a"), "--gt-source=render", "--max-visual-points", "7"]
+               + common) == 0
+    assert cli(["make-data", "--out", str(tmp_path / "b"), "--gt_source=render", "--max_visual_points", "7"]
+               + common) == 0
+    a = sorted(os.path.relpath(os.path.join(d, f), tmp_path / "a") for d, _, fs in os.walk(tmp_path / "a") for f in fs)
+    assert all(open(tmp_path / "a" / f, "rb").read() == open(tmp_path / "b" / f, "rb").read() for f in a)
+
+
+class _FakeTensor:
+    def __init__(self, a):
+        self.a = a
+
+    def detach(self):
+        return self
+
+    def cpu(self):
+        return self
+
+    def numpy(self):
+        return self.a
+
+
+def test_convert_torch_checkpoints_without_net_or_truncated(tmp_path, capsys, monkeypatch):
+    import sys
+    import types
+
+    pt = tmp_path / "model_00080.pt"
+    pt.write_bytes(b"PK\x03\x04 truncated")
+    cases = [
+        (lambda *a, **k: {"epoch": 80, "optimizer": {"lr": 1e-4}}, "no 'net'"),
+        (lambda *a, **k: {"net": _FakeTensor(np.zeros(3))}, "not a state dict"),
+        (lambda *a, **k: (_ for _ in ()).throw(RuntimeError(
+            "PytorchStreamReader failed reading zip archive: failed finding central directory")), "truncated"),
+    ]
+    for load, msg in cases:
+        monkeypatch.setitem(sys.modules, "torch", types.SimpleNamespace(load=load))
+        assert convert.main(["--torch", str(pt), "--out", str(tmp_path / "conv")]) == 2
+        line = _one_error(capsys, "tofjax convert")
+        assert str(pt) in line and msg in line, line
+    monkeypatch.setitem(sys.modules, "torch", None)  # torch not installed
+    assert convert.main(["--torch", str(pt), "--out", str(tmp_path / "conv")]) == 2
+    assert "needs torch" in _one_error(capsys, "tofjax convert")
+    assert not (tmp_path / "conv").exists()
+
+
+def test_readme_your_own_camera_section_and_its_flags():
+    import importlib
+
+    from absl import flags
+
+    from tofjax.cli import COMMANDS
+
+    text = open(os.path.join(REPO, "README.md"), encoding="utf-8").read()
+    assert "## Your own camera" in text
+    section = text.split("## Your own camera", 1)[1].split("\n## ", 1)[0]
+    for word in ("millimetres", "intrinsics.json", "multiple of 16", "--fit", "tofjax convert",
+                 "aligned", "synthetic"):
+        assert word in section, word
+    # Every flag the README's command lines use exists (parity keeps its own parser).
+    commands = re.findall(r"^tofjax (\S+)(.*(?:\\\n.*)*)", text.replace("\r", ""), flags=re.M)
+    assert len(commands) > 10
+    for name, rest in commands:
+        if name not in COMMANDS or name == "parity":
+            continue
+        fv = flags.FlagValues()
+        importlib.import_module(COMMANDS[name][0])._define(fv)
+        known = set(fv) | {"config", "print_config"}
+        for flag in re.findall(r"(?<![\w.])--([a-z][\w-]*)", rest):
+            assert flag.replace("-", "_") in known, (name, flag)

@@ -114,3 +114,48 @@ def test_resumed_log_drops_rows_after_the_checkpoint(tmp_path):
         w.write_scalars(4, {"loss": 40.0})
     rows = read_jsonl(os.path.join(tmp_path, "train.jsonl"))
     assert [(r["step"], r["loss"]) for r in rows] == [(1, 1.0), (2, 2.0), (3, 3.0), (4, 40.0)]
+
+
+def test_tensorboard_events_survive_kill_9(tmp_path):
+    code = ("import os, signal\n"
+            "from tofjax.logging_utils import MetricWriter\n"
+            f"w = MetricWriter({str(tmp_path)!r}, 'train')\n"
+            "w.write_scalars(1, {'loss_from_step_one': 0.5})\n"
+            "os.kill(os.getpid(), signal.SIGKILL)\n")
+    proc = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": REPO},
+                          capture_output=True, timeout=120)
+    assert proc.returncode == -9, proc.stderr
+    events = [os.path.join(tmp_path, "tb", "train", f) for f in os.listdir(tmp_path / "tb" / "train")]
+    assert len(events) == 1 and b"loss_from_step_one" in open(events[0], "rb").read()
+    assert read_jsonl(os.path.join(tmp_path, "train.jsonl"))[0]["loss_from_step_one"] == 0.5
+
+
+def test_first_step_says_it_compiles_and_quiets_the_xla_alarm(tmp_path, capsys, monkeypatch):
+    from tofjax import logging_utils
+
+    levels = []
+    monkeypatch.setattr(logging_utils, "_set_xla_min_log_level", levels.append)
+    _train(tmp_path, 2)
+    err = capsys.readouterr().err
+    assert err.count("tofjax: compiling the train step") == 1 and "for next time" in err
+    # XLA's C++ log muted to FATAL while compiling only, then back to the environment's level.
+    assert levels == [3, int(os.environ.get("TF_CPP_MIN_LOG_LEVEL", "0") or 0)]
+
+
+def test_compilation_cache_is_on_by_default(tmp_path):
+    from tofjax.commands.common import compilation_cache_dir
+
+    home = {"HOME": str(tmp_path)}
+    assert compilation_cache_dir({**home}) == os.path.join(str(tmp_path), ".cache", "tofjax", "xla")
+    assert compilation_cache_dir({**home, "TOFJAX_COMPILATION_CACHE": "off"}) is None
+    assert compilation_cache_dir({**home, "TOFJAX_COMPILATION_CACHE": "/x/y"}) == "/x/y"
+    assert compilation_cache_dir({**home, "JAX_COMPILATION_CACHE_DIR": "/set", "TOFJAX_COMPILATION_CACHE": "off"}) \
+        == "/set"
+    # Through a command's parser, in a fresh process without the tests' cache setting.
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(HOME=str(tmp_path), PYTHONPATH=REPO, XDG_CACHE_HOME="")
+    code = ("from tofjax.commands import common\n"
+            "common.parse('tofjax x', [], lambda fv: None)\n"
+            "import jax\nprint(jax.config.jax_compilation_cache_dir)\n")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == os.path.join(str(tmp_path), ".cache", "tofjax", "xla"), out.stderr

@@ -81,7 +81,7 @@ def bench_size(model, variables, h: int, w: int, n: int, repeats: int) -> dict:
 def main(argv: list[str]) -> int:
     if not any(a == "--config" or a.startswith("--config=") for a in argv):
         argv = ["--config", DEFAULT_CONFIG] + list(argv)
-    fv = parse("tofjax bench", argv, _define, with_config=True)
+    fv = parse("tofjax bench", argv, _define, with_config=True, doc=__doc__)
     sizes = _sizes(fv.sizes)
     import jax
 

@@ -25,10 +25,22 @@ ITEMS = ("state", "dataset", "config")
 COMPAT_SECTIONS = ("model",)
 # Model fields that change how, not what, is computed: a run may resume with another value.
 NON_STRUCTURAL = {"model": {"knn_block_size"}}
+# Fields a resumed run may change without a word: they decide how often it logs and saves, how
+# many checkpoints it keeps, how many workers read the data (bit-identical batches) and how long
+# it goes on (the schedule depends on the epoch, not on the total), never the numbers of the
+# steps it runs. Every other field (learning rate, seed, loss, data, eval_max_batches, which
+# decides the validation scores and so the "best" checkpoint, ...) needs allow_config_change.
+RESUME_FREE = frozenset({"name", "log_every_steps", "checkpoint_every_steps", "keep_checkpoints",
+                         "keep_best", "num_train_steps", "num_epochs", "data.worker_count",
+                         "model.knn_block_size"})
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used; the message is one line naming the path."""
+
+
+class UnreadableCheckpointError(CheckpointError):
+    """The files of a checkpoint step are missing or garbled (as opposed to another config's)."""
 
 
 def checkpoint_dir(workdir: str) -> str:
@@ -89,6 +101,43 @@ def check_compatible(saved: dict, config: ml_collections.ConfigDict, where: str)
                     f"this config has {section}.{key}={b.get(key)!r}")
 
 
+def config_changes(saved: dict, config: ml_collections.ConfigDict,
+                   ignore: frozenset = RESUME_FREE) -> list[tuple[str, Any, Any]]:
+    """[(field, saved value, new value)] for every leaf that differs, dotted names, sorted.
+
+    A field present on one side only shows "<absent>" on the other.
+    """
+    old, new = dict(flatten_config(saved)), dict(flatten_config(_config_json(config)))
+    absent = "<absent>"
+    return [(k, old.get(k, absent), new.get(k, absent)) for k in sorted(set(old) | set(new))
+            if k not in ignore and old.get(k, absent) != new.get(k, absent)]
+
+
+def flatten_config(d: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """Nested dict -> sorted [("a.b.c", leaf value), ...]."""
+    out = []
+    for key in sorted(d):
+        value = d[key]
+        if isinstance(value, dict):
+            out += flatten_config(value, f"{prefix}{key}.")
+        else:
+            out.append((f"{prefix}{key}", value))
+    return out
+
+
+def move_aside(manager: ocp.CheckpointManager, step: int) -> str:
+    """Rename checkpoints/<step> to checkpoints/<step>.corrupt (kept for inspection, no longer
+    a step: orbax lists only integer names). Returns the new path."""
+    src = os.path.join(str(manager.directory), str(step))
+    dst = src + ".corrupt"
+    n = 1
+    while os.path.exists(dst):
+        n += 1
+        dst = f"{src}.corrupt{n}"
+    os.rename(src, dst)
+    return dst
+
+
 def resolve_step(manager: ocp.CheckpointManager, which: str | int | None) -> int:
     """"latest" / None, "best" (lowest validation RMSE) or a step number -> an existing step."""
     steps = sorted(manager.all_steps())
@@ -114,7 +163,7 @@ def read_config(manager: ocp.CheckpointManager, step: int) -> dict:
     try:
         restored = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
     except Exception as e:  # orbax raises a variety of types for missing or garbled files
-        raise CheckpointError(f"{where}: cannot read the saved config ({type(e).__name__}: "
+        raise UnreadableCheckpointError(f"{where}: cannot read the saved config ({type(e).__name__}: "
                               f"{str(e).splitlines()[0] if str(e) else ''})") from None
     return dict(restored["config"])
 
@@ -145,6 +194,6 @@ def restore(manager: ocp.CheckpointManager, step: int | None, target_state: Any,
         restored = manager.restore(step, args=ocp.args.Composite(**items))
     except Exception as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise CheckpointError(f"{where}: corrupt or incompatible checkpoint "
+        raise UnreadableCheckpointError(f"{where}: corrupt or incompatible checkpoint "
                               f"({type(e).__name__}: {msg[:200]})") from None
     return restored["state"], int(step)

@@ -1,7 +1,10 @@
 """The `tofjax` command: one subcommand per job, each implemented in its own module.
 
 Every target is a `main(argv: list[str]) -> int` that parses its own arguments, so the
-subcommands stay independent and importing this file stays cheap (jax loads lazily).
+subcommands stay independent and importing this file stays cheap (jax loads lazily). All but
+parity parse with `tofjax.commands.common.parse`: underscore flag names (hyphens accepted),
+`tofjax CMD: error: ...` on one line, exit status 2 for a usage or input error, 1 for a check
+that ran and failed. `tofjax CMD --help` lists a command's flags.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ COMMANDS = {
     "gt": ("tofjax.groundtruth.cli", "build reconstruction-based ground truth from a point-cloud map"),
     "train": ("tofjax.commands.train", "train a model from an ml_collections config"),
     "eval": ("tofjax.commands.eval", "evaluate a checkpoint under a protocol"),
-    "predict": ("tofjax.commands.predict", "complete one RGB + sparse depth pair"),
+    "predict": ("tofjax.commands.predict", "complete one RGB + sparse depth pair, or folders of them"),
     "convert": ("tofjax.commands.convert", "turn a reference torch checkpoint into an orbax checkpoint"),
     "bench": ("tofjax.bench", "parameters, FLOPs, compile time, latency and memory"),
     "demo": ("tofjax.demo", "synthetic data -> short training -> evaluation report"),
@@ -36,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
-        print(f"tofjax: unknown command {name!r}\n{_usage()}", file=sys.stderr)
+        print(f"tofjax: error: unknown command {name!r}\n{_usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
     return int(module.main(rest) or 0)

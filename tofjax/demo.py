@@ -55,7 +55,7 @@ def _plot_training(workdir: str, path: str) -> bool:
 def main(argv: list[str]) -> int:
     if not any(a == "--config" or a.startswith("--config=") for a in argv):
         argv = ["--config", DEMO_CONFIG] + list(argv)
-    fv = parse("tofjax demo", argv, _define, with_config=True)
+    fv = parse("tofjax demo", argv, _define, with_config=True, doc=__doc__)
     require(fv, "workdir")
     if fv.sequences < 3:
         raise UsageError("--sequences must be at least 3 (train, val and test sequences)")
@@ -81,7 +81,9 @@ def main(argv: list[str]) -> int:
         print(f"[1/4] synthetic data: reusing {data_root}")
     else:
         print(f"[1/4] synthetic data -> {data_root}")
-        rc = make_data.main(args + ([] if fv.progress else ["--quiet"]))
+        # --overwrite: a folder with nothing but make-data's own files (an earlier run stopped
+        # before its split was written) is replaced; anything else is refused by make-data.
+        rc = make_data.main(args + ["--overwrite"] + ([] if fv.progress else ["--quiet"]))
         if rc:
             raise UsageError(f"make-data failed with status {rc}")
         with open(stamp, "w", encoding="utf-8") as f:

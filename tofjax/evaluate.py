@@ -8,6 +8,7 @@ same metric code; `evaluate_workdir` restores a checkpoint and writes the report
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -19,6 +20,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from tofjax import baselines, checkpointing, metrics, parallel
+from tofjax.logging_utils import compiling
 
 # protocol -> (loader input_mode, visual_keep_fraction)
 PROTOCOLS = {
@@ -42,8 +44,12 @@ def default_loader_fn() -> Callable:
 
 
 def make_eval_loader(config, split: str, protocol: str, loader_fn: Callable | None = None,
-                     batch_size: int | None = None):
-    """The deterministic (no augmentation, one epoch, no dropped remainder) loader of a split."""
+                     batch_size: int | None = None, source_overrides: dict | None = None):
+    """The deterministic (no augmentation, one epoch, no dropped remainder) loader of a split.
+
+    source_overrides replace entries of train.data_source_kwargs(config), e.g.
+    {"image_size": None, "fit": "crop"} to take records of any size (see `any_size_source`).
+    """
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; known: {', '.join(PROTOCOLS)}")
     from tofjax.train import data_source_kwargs
@@ -54,7 +60,35 @@ def make_eval_loader(config, split: str, protocol: str, loader_fn: Callable | No
                      num_points=config.data.num_points, seed=EVAL_SEED, train=False,
                      input_mode=input_mode, visual_keep_fraction=keep, num_epochs=1,
                      worker_count=config.data.worker_count, drop_remainder=False,
-                     **data_source_kwargs(config))
+                     **{**data_source_kwargs(config), **(source_overrides or {})})
+
+
+def any_size_source(config, fit: str = "none") -> dict:
+    """Loader overrides that evaluate records of any multiple of 16 (fit "none"), or of any size
+    centre-cropped / zero-padded to one (fit "crop" / "pad"), instead of only the config's size.
+
+    The network runs at any multiple of 16; only a batch must share one size. NYUv2 frames are
+    always cropped to the config's size.
+    """
+    return {"image_size": None, "fit": fit} if config.data.format == "laser_tof" else {}
+
+
+def missing_inputs(config, split: str, protocol: str) -> str | None:
+    """Why `protocol` cannot run on this split (e.g. "no sparse_visual map <path>"), or None."""
+    from tofjax.data.laser_tof import load_split, visual_name
+
+    input_mode, _ = PROTOCOLS[protocol]
+    if input_mode != "tof_visual":
+        return None
+    if config.data.format != "laser_tof":
+        return f"{config.data.format} data has no visual-SLAM points"
+    root = config.data.root
+    entries = load_split(os.path.join(root, "split.json")).get(split, [])
+    for e in entries:
+        path = os.path.join(root, visual_name(e["guide_name"]))
+        if not os.path.exists(path):
+            return f"no ToF&Visual map {path}"
+    return None
 
 
 class Evaluator:
@@ -65,13 +99,15 @@ class Evaluator:
     """
 
     def __init__(self, config: ml_collections.ConfigDict, model=None, mesh=None,
-                 loader_fn: Callable | None = None):
+                 loader_fn: Callable | None = None, source_overrides: dict | None = None):
         from tofjax.train import eval_step  # late: train imports this module's users
 
         self.config = config
         self.model = model
         self.mesh = mesh or parallel.make_mesh()
         self.loader_fn = loader_fn
+        self.source_overrides = source_overrides
+        self._compiled_shapes: set = set()
         self.max_depth = float(config.model.max_depth)
         rep, bsh = parallel.replicated(self.mesh), parallel.batch_sharding(self.mesh)
         if model is not None:
@@ -89,7 +125,8 @@ class Evaluator:
                 raise ValueError(f"unknown method {m!r}; known: model, {', '.join(baselines.BASELINES)}")
         if "model" in methods and (self.model is None or variables is None):
             raise ValueError("method 'model' needs a model and its variables")
-        loader = loader if loader is not None else make_eval_loader(self.config, split, protocol, self.loader_fn)
+        loader = loader if loader is not None else make_eval_loader(self.config, split, protocol, self.loader_fn,
+                                                                    source_overrides=self.source_overrides)
         accs = {m: metrics.MetricAccumulator(self.max_depth) for m in methods}
         panels: dict[str, list] = {}
         n_dev = self.mesh.devices.size
@@ -106,7 +143,11 @@ class Evaluator:
             preds = {}
             for m in methods:
                 if m == "model":
-                    out = self._eval(variables, parallel.shard_batch(padded, self.mesh))
+                    shape = padded["rgb"].shape
+                    with contextlib.nullcontext() if shape in self._compiled_shapes else \
+                            compiling(f"the evaluation step for {shape[1]}x{shape[2]} images"):
+                        out = self._eval(variables, parallel.shard_batch(padded, self.mesh))
+                    self._compiled_shapes.add(shape)
                     per, sums, counts = out["per_sample"], out["range_sums"], out["range_counts"]
                     preds[m] = np.asarray(out["pred"])
                 else:
@@ -142,7 +183,14 @@ def load_checkpoint(workdir: str, checkpoint: str | int | None = None, mesh=None
     mesh = mesh or parallel.make_mesh()
     model = train.build_model(config)
     target = train.abstract_train_state(config, model, 1, mesh)
-    state, step = checkpointing.restore(manager, step, target)
+    try:
+        state, step = checkpointing.restore(manager, step, target)
+    except checkpointing.UnreadableCheckpointError as e:
+        others = sorted(s for s in manager.all_steps() if s != step)
+        if not others:
+            raise
+        raise checkpointing.UnreadableCheckpointError(
+            f"{e}; other checkpoints: steps {others} (choose one with --checkpoint STEP)") from None
     manager.close()
     return config, model, {"params": state.params, "batch_stats": state.batch_stats}, step
 
@@ -150,23 +198,39 @@ def load_checkpoint(workdir: str, checkpoint: str | int | None = None, mesh=None
 def evaluate_workdir(workdir: str, *, split: str = "test", protocols: Sequence[str] = ("tof",),
                      checkpoint: str | int | None = None, data_root: str | None = None,
                      methods: Sequence[str] = ("model",) + baselines.BASELINES, max_batches: int = -1,
-                     num_panels: int = 4, out_dir: str | None = None, progress: bool = True) -> dict:
+                     num_panels: int = 4, out_dir: str | None = None, progress: bool = True,
+                     fit: str | None = None, skip_missing: bool = False) -> dict:
     """Evaluate a checkpoint of `workdir` under each protocol; write one report folder per protocol.
 
-    Returns {protocol: {"results": ..., "paths": ...}}. Reports go to
-    out_dir (default WORKDIR/eval/step_<k>)/<split>_<protocol>/.
+    Returns {protocol: {"results": ..., "paths": ...}}, and {protocol: {"skipped": reason}} for a
+    protocol whose inputs the split lacks when skip_missing (else that is a DataError, raised
+    before anything is evaluated). Reports go to out_dir (default
+    WORKDIR/eval/step_<k>)/<split>_<protocol>/. fit: None evaluates only records of the config's
+    size; "none" / "crop" / "pad" any size (`any_size_source`).
     """
     from tofjax import report
+    from tofjax.data.laser_tof import DataError
 
     mesh = parallel.make_mesh()
     methods = ("model",) + tuple(m for m in methods if m != "model")
     config, model, variables, step = load_checkpoint(workdir, checkpoint, mesh)
     if data_root:
         config.data.root = data_root
-    evaluator = Evaluator(config, model, mesh)
-    out_dir = out_dir or os.path.join(workdir, "eval", f"step_{step}")
     summary = {}
     for protocol in protocols:
+        reason = missing_inputs(config, split, protocol)
+        if reason and not skip_missing:
+            raise DataError(f"protocol {protocol}: {reason}")
+        if reason:
+            summary[protocol] = {"skipped": reason}
+    if len(summary) == len(protocols):
+        raise DataError(f"no protocol can run on split {split!r} of {config.data.root}: "
+                        + "; ".join(f"{p}: {v['skipped']}" for p, v in summary.items()))
+    evaluator = Evaluator(config, model, mesh, source_overrides=None if fit is None else any_size_source(config, fit))
+    out_dir = out_dir or os.path.join(workdir, "eval", f"step_{step}")
+    for protocol in protocols:
+        if protocol in summary:
+            continue
         results, panels = evaluator.run(variables, split=split, protocol=protocol, methods=methods,
                                         max_batches=max_batches, num_panels=num_panels, progress=progress)
         where = os.path.join(out_dir, f"{split}_{protocol}")

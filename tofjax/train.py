@@ -7,9 +7,11 @@ progress bar + JSONL/TensorBoard logs, validate, checkpoint, repeat.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import os
+import sys
 from typing import Any, Callable
 
 import jax
@@ -20,6 +22,7 @@ import optax
 from flax.training import train_state
 
 from tofjax import checkpointing, losses, metrics, parallel
+from tofjax.logging_utils import compiling
 
 log = logging.getLogger("tofjax.train")
 
@@ -194,11 +197,14 @@ def make_train_step(model, config, steps_per_epoch: int, mesh):
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model=None,
-                       loader_fn: Callable | None = None, progress: bool = True) -> TrainState:
+                       loader_fn: Callable | None = None, progress: bool = True,
+                       allow_config_change: bool = False) -> TrainState:
     """Train (resuming from WORKDIR/checkpoints if present), validate and checkpoint.
 
     model / loader_fn default to ToFormer(config.model) and tofjax.data.pipeline.make_loader; tests
     pass small stand-ins. Logs: WORKDIR/train.jsonl, WORKDIR/val.jsonl, WORKDIR/tb/.
+    Resuming: see `check_resume_config` (changed fields) and `restore_newest_intact` (a corrupt
+    latest checkpoint).
     """
     from tqdm.auto import tqdm
 
@@ -209,9 +215,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
     os.makedirs(workdir, exist_ok=True)
     manager = checkpointing.make_manager(workdir, config.keep_checkpoints, config.keep_best)
     latest = manager.latest_step()
-    if latest is not None:  # a checkpoint of another model config is refused before any work
-        where = os.path.join(str(manager.directory), str(latest))
-        checkpointing.check_compatible(checkpointing.read_config(manager, latest), config, where)
+    if latest is not None:  # another model, or silently other numbers, are refused before any work
+        check_resume_config(manager, config, allow_config_change)
     mesh = parallel.make_mesh()
     loader_fn = loader_fn or default_loader_fn()
     model = model if model is not None else build_model(config)
@@ -224,15 +229,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
                          visual_keep_fraction=config.data.visual_keep_fraction, num_epochs=None,
                          worker_count=config.data.worker_count, drop_remainder=True,
                          **data_source_kwargs(config))
-    data_it = iter(train_ds)
     key = jax.random.PRNGKey(config.seed)
     init_key, dropout_base = jax.random.split(key)
     start = 0
     if latest is not None:  # resume: restore into the abstract state, no init compile needed
-        state, start = checkpointing.restore(manager, latest, abstract_train_state(config, model, spe, mesh),
-                                             data_it, config)
+        manager, state, start, data_it = restore_newest_intact(
+            manager, abstract_train_state(config, model, spe, mesh), lambda: iter(train_ds), config, workdir)
         log.info("resumed %s at step %d", workdir, start)
     else:
+        data_it = iter(train_ds)
         state = parallel.replicate(create_train_state(init_key, config, model, spe), mesh)
     p_train = make_train_step(model, config, spe, mesh)
     evaluator = Evaluator(config, model, mesh, loader_fn) if config.eval_every_epochs > 0 else None
@@ -246,7 +251,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
             epoch = step // spe
             weights = jnp.asarray(losses.scale_weights_for_epoch(epoch, sched), jnp.float32)
             batch = parallel.shard_batch(next(data_it), mesh)
-            state, m = p_train(state, batch, weights, jax.random.fold_in(dropout_base, step))
+            with compiling("the train step") if step == start else contextlib.nullcontext():
+                state, m = p_train(state, batch, weights, jax.random.fold_in(dropout_base, step))
             m = jax.device_get(m)  # a sync per step: non-finite steps are caught as they happen
             if not bool(m["finite"]):
                 skipped += 1
@@ -275,6 +281,62 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
     manager.wait_until_finished()
     manager.close()
     return state
+
+
+def check_resume_config(manager, config: ml_collections.ConfigDict, allow_config_change: bool) -> None:
+    """Compare the newest readable checkpoint's config with `config` before resuming.
+
+    A model-shape change is always refused (checkpointing.check_compatible). Any other changed
+    field outside checkpointing.RESUME_FREE is printed as `field: old -> new` and refused unless
+    allow_config_change: a silently different run is a lost experiment.
+    """
+    for step in sorted(manager.all_steps(), reverse=True):
+        where = os.path.join(str(manager.directory), str(step))
+        try:
+            saved = checkpointing.read_config(manager, step)
+        except checkpointing.UnreadableCheckpointError:
+            continue  # restore_newest_intact says so and falls back
+        checkpointing.check_compatible(saved, config, where)
+        changes = checkpointing.config_changes(saved, config)
+        if not changes:
+            return
+        head = "resuming with a changed config" if allow_config_change else "the config differs from the checkpoint's"
+        print(f"tofjax: {head} ({where}):", file=sys.stderr)
+        for field, old, new in changes:
+            print(f"  {field}: {old!r} -> {new!r}", file=sys.stderr)
+        if not allow_config_change:
+            raise checkpointing.CheckpointError(
+                f"{where}: {len(changes)} config field(s) differ from the checkpoint's "
+                f"({', '.join(c[0] for c in changes)}); pass --allow_config_change to resume with them "
+                "anyway, or train into a new --workdir")
+        return
+
+
+def restore_newest_intact(manager, target, make_iterator: Callable, config, workdir: str):
+    """Restore the newest checkpoint that reads back; corrupt newer ones are moved aside
+    (checkpoints/<step>.corrupt) with a warning naming both, so the run can save those steps
+    again. Returns (manager, state, step, data iterator at the restored position)."""
+    bad = []
+    for step in sorted(manager.all_steps(), reverse=True):
+        data_it = make_iterator()  # a fresh one per try: a failed restore may have moved it
+        try:
+            checkpointing.read_config(manager, step)
+            state, step = checkpointing.restore(manager, step, target, data_it)
+        except checkpointing.UnreadableCheckpointError as e:
+            bad.append((step, str(e)))
+            continue
+        if bad:
+            for b, msg in bad:
+                moved = checkpointing.move_aside(manager, b)
+                log.warning("checkpoint %s is unreadable (%s); moved it to %s and resuming from the newest "
+                            "intact checkpoint, step %d", os.path.join(str(manager.directory), str(b)),
+                            msg.split(": ", 1)[-1], moved, step)
+            manager.close()
+            manager = checkpointing.make_manager(workdir, config.keep_checkpoints, config.keep_best)
+        return manager, state, step, data_it
+    raise checkpointing.CheckpointError(
+        f"{manager.directory}: no intact checkpoint to resume from ({bad[0][1] if bad else 'none'}); "
+        "move the checkpoints folder away to start afresh")
 
 
 def _protocol_of(config) -> str:

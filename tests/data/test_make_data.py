@@ -58,7 +58,7 @@ def test_show_sample(tiny_dataset, tmp_path):
     assert cli(["show-sample", tiny_dataset, "--index", "1", "--out", str(out)]) == 0
     img = cv2.imread(str(out))
     assert img.shape[1] == 4 * 64 and img.shape[0] > 48
-    assert cli(["show-sample", tiny_dataset, "--index", "99", "--out", str(out)]) == 1
+    assert cli(["show-sample", tiny_dataset, "--index", "99", "--out", str(out)]) == 2
 
 
 def test_reconstruction_gt_source(tmp_path):
@@ -67,3 +67,61 @@ def test_reconstruction_gt_source(tmp_path):
                 "--height", "48", "--width", "64", "--gt-source", "reconstruction", "--quiet"]) == 0
     gt = cv2.imread(str(out / "seq000_corridor" / "gt" / "000000.png"), cv2.IMREAD_UNCHANGED)
     assert gt.dtype == np.uint16 and gt.shape == (48, 64) and (gt > 0).any()
+
+
+SMALL = ["--seed", "1", "--frames", "1", "--height", "16", "--width", "16", "--quiet"]
+
+
+def test_non_empty_out_is_refused_or_replaced_whole(tmp_path, capsys):
+    out, fresh = tmp_path / "ds", tmp_path / "fresh"
+    assert cli(["make-data", "--out", str(out), "--sequences", "3"] + SMALL) == 0
+    # Same folder again with fewer sequences: refused, nothing touched.
+    before = {f: open(out / f, "rb").read() for f in tree(out)}
+    assert cli(["make-data", "--out", str(out), "--sequences", "2"] + SMALL) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("tofjax make-data: error: ") and "--overwrite" in err[0]
+    assert {f: open(out / f, "rb").read() for f in tree(out)} == before
+    # --overwrite replaces it whole: no stale seq002 in split.json, byte-identical to a fresh run.
+    assert cli(["make-data", "--out", str(out), "--sequences", "2", "--overwrite"] + SMALL) == 0
+    assert cli(["make-data", "--out", str(fresh), "--sequences", "2"] + SMALL) == 0
+    assert tree(out) == tree(fresh) and not any(f.startswith("seq002") for f in tree(out))
+    assert all(filecmp.cmp(out / f, fresh / f, shallow=False) for f in tree(out))
+    assert "seq002" not in open(out / "split.json").read()
+    assert sorted(os.listdir(tmp_path)) == ["ds", "fresh"]  # no temporary folders left
+    # A folder holding anything make-data does not write is never cleared.
+    (out / "notes.txt").write_text("mine")
+    assert cli(["make-data", "--out", str(out), "--sequences", "2", "--overwrite"] + SMALL) == 2
+    assert "notes.txt" in capsys.readouterr().err and (out / "notes.txt").exists()
+
+
+def test_show_sample_titles_never_overlap_at_96_px():
+    from tofjax.data.show_sample import render_sample
+
+    rng = np.random.default_rng(0)
+    h, w = 48, 96
+    gt = rng.uniform(1, 5, (h, w)).astype(np.float32)
+    tof = np.where(rng.random((h, w)) < 0.5, gt, 0).astype(np.float32)   # "ToF (2300 px)"
+    rec = {"rgb": np.full((h, w, 3), 200, np.uint8), "tof": tof, "visual": gt.copy(), "gt": gt}
+    img = render_sample(rec)
+    assert img.shape[1] == 4 * w
+    strip = img[: img.shape[0] - h - 40]          # above the panels, below nothing
+    assert strip.shape[0] >= 14
+    for k in range(4):
+        panel = strip[:, k * w:(k + 1) * w]
+        assert panel[:, 2:-2].max() > 128, k      # each title is there ...
+        assert panel[:, -2:].max() == 0, k        # ... and ends inside its own panel
+    # The panels below the strip are the images themselves, untouched by text.
+    assert np.array_equal(img[strip.shape[0]:strip.shape[0] + h, :w], rec["rgb"])
+
+
+def test_show_sample_of_a_tof_only_folder(tiny_dataset, tmp_path, capsys):
+    import shutil
+
+    root = tmp_path / "tof_only"
+    shutil.copytree(tiny_dataset, root)
+    for seq in os.listdir(root):
+        shutil.rmtree(root / seq / "sparse_visual", ignore_errors=True)
+    out = tmp_path / "s.png"
+    assert cli(["show-sample", str(root), "--index", "0", "--out", str(out)]) == 0
+    assert "no ToF&Visual map" in capsys.readouterr().err
+    assert cv2.imread(str(out)).shape[1] == 4 * 64

@@ -93,3 +93,54 @@ def test_livingroom_as_test_set(shared_dir):
     b = take(make_dataset(src, num_epochs=1, **dict(KW, batch_size=1)), 1)[0]
     assert b["rgb"].shape == (1, 480, 640, 3) and b["point_mask"].all()
     np.testing.assert_allclose(b["K"][0], [525.0, 525.0, 319.5, 239.5])
+
+
+def test_per_sequence_intrinsics_override_the_roots(tiny_dataset, tmp_path):
+    import json
+    import shutil
+
+    from tofjax.data.pipeline import LaserToFSource
+
+    root = tmp_path / "mixed"
+    shutil.copytree(tiny_dataset, root)
+    src = LaserToFSource(str(root), "test")
+    seq = src.entries[0]["rgb_name"].split("/")[0]
+    root_K = src.load(0)["K"]
+    # This sequence was filmed with another camera, described at 96x128: scaled to 48x64.
+    (root / seq / "intrinsics.json").write_text(json.dumps(
+        {"fx": 100.0, "fy": 110.0, "cx": 60.0, "cy": 50.0, "height": 96, "width": 128}))
+    src = LaserToFSource(str(root), "test")
+    np.testing.assert_allclose(src.load(0)["K"], [50.0, 55.0, 30.0, 25.0])
+    val = LaserToFSource(str(root), "val")                   # another sequence keeps the root's
+    assert not val.entries[0]["rgb_name"].startswith(seq + "/")
+    np.testing.assert_allclose(val.load(0)["K"], root_K)
+
+
+def test_fit_crop_and_pad_to_multiples_of_16():
+    from tofjax.data.fit import fit_maps
+
+    rgb = np.arange(40 * 56 * 3, dtype=np.float32).reshape(40, 56, 3)
+    depth = np.ones((40, 56), np.float32)
+    K = np.array([50.0, 50.0, 28.0, 20.0])
+    maps, Kc = fit_maps({"rgb": rgb, "depth": depth, "visual": None}, K, "crop")
+    assert maps["rgb"].shape == (32, 48, 3) and maps["depth"].shape == (32, 48) and maps["visual"] is None
+    np.testing.assert_array_equal(maps["rgb"], rgb[4:36, 4:52])
+    np.testing.assert_allclose(Kc, [50.0, 50.0, 24.0, 16.0])   # the principal point moves with the crop
+    maps, Kp = fit_maps({"rgb": rgb, "depth": depth}, K, "pad")
+    assert maps["depth"].shape == (48, 64) and maps["depth"][40:].max() == 0 and maps["depth"][:, 56:].max() == 0
+    np.testing.assert_array_equal(maps["rgb"][:40, :56], rgb)
+    np.testing.assert_allclose(Kp, K)
+
+
+def test_loader_at_any_size_with_fit(tmp_path):
+    from tofjax.data import make_data
+    from tofjax.data.laser_tof import DataError
+
+    root = str(tmp_path / "odd")
+    assert make_data.main(["--out", root, "--sequences", "2", "--frames", "1", "--height", "40", "--width", "56",
+                           "--quiet"]) == 0
+    for fit, shape in (("crop", (32, 48)), ("pad", (48, 64))):
+        batch = next(iter(make_loader(root, "test", batch_size=1, num_points=16, fit=fit)))
+        assert batch["rgb"].shape == (1, *shape, 3) and batch["gt"].shape == (1, *shape, 1)
+    with pytest.raises(DataError, match=r"000000.png: 56x40 is not a multiple of 16.*--fit"):
+        next(iter(make_loader(root, "test", batch_size=1, num_points=16, fit="none")))

@@ -70,3 +70,17 @@ def test_bad_inputs_give_one_line_errors(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert msg in err and len(err.splitlines()) == 1, err
     assert not (tmp_path / "o").exists()             # nothing written on failure
+
+
+def test_truncated_npy_map_error_names_the_file(tmp_path, capsys):
+    np.save(tmp_path / "poses.npy", np.eye(4)[None])
+    full = tmp_path / "full.npy"
+    np.save(full, _wall_map(n=30))
+    cut = tmp_path / "cut.npy"
+    cut.write_bytes(full.read_bytes()[:300])
+    rc = main(["--map", str(cut), "--poses", str(tmp_path / "poses.npy"), "--intrinsics", "20,20,11.5,8.5",
+               "--height", "18", "--width", "24", "--out", str(tmp_path / "o")])
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("tofjax gt: error: ") and str(cut) in err, err
+    assert not (tmp_path / "o").exists()

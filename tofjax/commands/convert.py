@@ -23,7 +23,7 @@ def _define(fv):
 def main(argv: list[str]) -> int:
     if not any(a == "--config" or a.startswith("--config=") for a in argv):
         argv = ["--config", DEFAULT_CONFIG] + list(argv)
-    fv = parse("tofjax convert", argv, _define, with_config=True)
+    fv = parse("tofjax convert", argv, _define, with_config=True, doc=__doc__)
     require(fv, "torch", "out")
     if not os.path.isfile(fv.torch):
         raise UsageError(f"--torch {fv.torch}: no such file")

@@ -1,4 +1,9 @@
-"""`tofjax train --config C --workdir W [--config.x=...]`: train, resuming W if it has checkpoints."""
+"""`tofjax train --config C --workdir W [--config.x=...]`: train, resuming W if it has checkpoints.
+
+`--config C --help` lists every config field; `--print_config` prints the resolved config.
+Resuming with a config that differs from the checkpoint's in a field that changes the run's
+numbers (learning rate, seed, loss, data, ...) is refused unless --allow_config_change is given.
+"""
 
 from __future__ import annotations
 
@@ -12,16 +17,20 @@ def _define(fv):
 
     flags.DEFINE_string("workdir", None, "run folder: checkpoints, logs, TensorBoard", flag_values=fv)
     flags.DEFINE_bool("progress", True, "show a progress bar", flag_values=fv)
+    flags.DEFINE_bool("allow_config_change", False,
+                      "resume even if the config differs from the checkpoint's (changes are printed)",
+                      flag_values=fv)
 
 
 @one_line_errors("tofjax train")
 def main(argv: list[str]) -> int:
-    fv = parse("tofjax train", argv, _define, with_config=True)
+    fv = parse("tofjax train", argv, _define, with_config=True, doc=__doc__)
     require(fv, "workdir")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from tofjax import train
 
     config = fv.config
-    train.train_and_evaluate(config, fv.workdir, progress=fv.progress)
+    train.train_and_evaluate(config, fv.workdir, progress=fv.progress,
+                             allow_config_change=fv.allow_config_change)
     print(f"tofjax train: done; checkpoints in {fv.workdir}/checkpoints, logs in {fv.workdir}/train.jsonl")
     return 0

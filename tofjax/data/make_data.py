@@ -3,40 +3,58 @@
 <out>/<seq>/{color,gt,sparse,sparse_visual}/<frame>.png, <out>/<seq>/poses.txt (camera-to-world
 rows, metres), <out>/intrinsics.json and <out>/split.json (val/test sequences unseen in train).
 The same arguments give byte-identical files: every random draw is seeded from
-(seed, sequence, frame) and PNG/JSON/text writers are deterministic.
+(seed, sequence, frame) and PNG/JSON/text writers are deterministic. --out must be new or empty
+(--overwrite replaces an earlier make-data output), and the dataset appears there only once it
+is complete, so no run mixes with another's files.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
+import re
+import shutil
 import sys
+import tempfile
 
 import cv2
 import numpy as np
 
+from tofjax.commands.common import UsageError, one_line_errors, parse, require
 from tofjax.data.laser_tof import depth_to_png16, make_split, write_json, write_png
 from tofjax.data.slam_sim import SlamConfig, combine_tof_visual, simulate_visual_points
 from tofjax.data.synthetic import SCENE_KINDS, camera_trajectory, intrinsics_for_size, make_scene, render_frame
 from tofjax.data.tof_sim import simulate_tof
 
+PROG = "tofjax make-data"
+# What make-data (and the demo, which stamps its arguments there) writes at the top of --out:
+# only a folder holding nothing else may be cleared by --overwrite.
+OWN_ENTRIES = re.compile(r"^(seq\d{3}_[a-z]+|split\.json|intrinsics\.json|demo_make_data_args\.json)$")
+
+
+def _define(fv):
+    from absl import flags
+
+    flags.DEFINE_string("out", None, "output folder (must be new or empty, see --overwrite)", flag_values=fv)
+    flags.DEFINE_bool("overwrite", False, "replace an earlier make-data output in --out (only once the new "
+                      "dataset is complete)", flag_values=fv)
+    flags.DEFINE_integer("seed", 0, "seed of every random draw", flag_values=fv)
+    flags.DEFINE_integer("sequences", 4, "number of sequences", flag_values=fv)
+    flags.DEFINE_integer("frames", 20, "frames per sequence", flag_values=fv)
+    flags.DEFINE_integer("height", 480, "image height, pixels", flag_values=fv)
+    flags.DEFINE_integer("width", 640, "image width, pixels", flag_values=fv)
+    flags.DEFINE_string("kinds", ",".join(SCENE_KINDS), "scene kinds to cycle through", flag_values=fv)
+    flags.DEFINE_enum("gt_source", "render", ("render", "reconstruction"),
+                      "render: exact ray-cast depth; reconstruction: simulated LiDAR map (tofjax.groundtruth)",
+                      flag_values=fv)
+    flags.DEFINE_enum("detector", "orb", ("orb", "fast", "gftt"), "visual-SLAM keypoints", flag_values=fv)
+    flags.DEFINE_integer("max_visual_points", 400, "per 640x480 frame", flag_values=fv)
+    flags.DEFINE_float("step", 0.25, "camera travel per frame, metres", flag_values=fv)
+    flags.DEFINE_bool("quiet", False, "no progress bar", flag_values=fv)
+
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(prog="tofjax make-data", description=__doc__.splitlines()[0])
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sequences", type=int, default=4)
-    p.add_argument("--frames", type=int, default=20, help="frames per sequence")
-    p.add_argument("--height", type=int, default=480)
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--kinds", default=",".join(SCENE_KINDS), help="scene kinds to cycle through")
-    p.add_argument("--gt-source", choices=("render", "reconstruction"), default="render",
-                   help="render: exact ray-cast depth; reconstruction: simulated LiDAR map (tofjax.groundtruth)")
-    p.add_argument("--detector", choices=("orb", "fast", "gftt"), default="orb", help="visual-SLAM keypoints")
-    p.add_argument("--max-visual-points", type=int, default=400, help="per 640x480 frame")
-    p.add_argument("--step", type=float, default=0.25, help="camera travel per frame, metres")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    return p.parse_args(argv)
+    """The flags of make-data (absl; hyphenated names are accepted too)."""
+    return parse(PROG, argv, _define, doc=__doc__)
 
 
 def sequence_name(i: int, kind: str) -> str:
@@ -74,34 +92,79 @@ def write_sequence(out: str, i: int, kind: str, args, progress=None) -> None:
     os.replace(tmp, os.path.join(seq, "poses.txt"))
 
 
+def check_out(out: str, overwrite: bool) -> bool:
+    """Refuse a non-empty --out unless --overwrite, and refuse to clear anything make-data did not
+    write. Returns True if an earlier output is to be replaced."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UsageError(f"--out {out}: is a file")
+    entries = sorted(os.listdir(out)) if os.path.isdir(out) else []
+    if not entries:
+        return False
+    if not overwrite:
+        raise UsageError(f"--out {out}: not empty ({len(entries)} entries, e.g. {entries[0]!r}); choose a new "
+                         "folder, or pass --overwrite to replace an earlier make-data output")
+    foreign = [e for e in entries if not OWN_ENTRIES.match(e)]
+    if foreign:
+        raise UsageError(f"--out {out}: holds {foreign[0]!r}, which make-data does not write; "
+                         "--overwrite only replaces a folder of make-data's own files")
+    return True
+
+
+@one_line_errors(PROG)
 def main(argv: list[str]) -> int:
     args = parse_args(argv)
+    require(args, "out")
     kinds = [k for k in args.kinds.split(",") if k]
     bad = [k for k in kinds if k not in SCENE_KINDS]
     if bad or not kinds:
-        print(f"make-data: --kinds: unknown {bad}; choose from {list(SCENE_KINDS)}", file=sys.stderr)
-        return 2
+        raise UsageError(f"--kinds: unknown {bad}; choose from {list(SCENE_KINDS)}")
     if args.sequences < 1 or args.frames < 1 or args.height < 8 or args.width < 8:
-        print("make-data: need --sequences >= 1, --frames >= 1 and an image of at least 8x8", file=sys.stderr)
-        return 2
-    os.makedirs(args.out, exist_ok=True)
-    from tqdm import tqdm
-    bar = tqdm(total=args.sequences * args.frames, desc="make-data", unit="frame", disable=args.quiet)
-    for i in range(args.sequences):
-        write_sequence(args.out, i, kinds[i % len(kinds)], args, bar)
-    bar.close()
-    n_test = 1 if args.sequences >= 2 else 0
-    n_val = 1 if args.sequences >= 3 else 0
-    split = make_split(args.out, args.seed, val_sequences=n_val, test_sequences=n_test) if n_test else \
-        {"train": [], "val": [], "test": []}
-    if not n_test:   # one sequence: nothing can stay unseen; use it for everything, and say so
-        from tofjax.data.laser_tof import list_sequence
-        split["train"] = list_sequence(args.out, sequence_name(0, kinds[0]))
-        print("make-data: one sequence only: no unseen val/test sequences", file=sys.stderr)
-    write_json(os.path.join(args.out, "split.json"), split)
-    fx, fy, cx, cy = intrinsics_for_size(args.height, args.width)
-    write_json(os.path.join(args.out, "intrinsics.json"),
-               {"height": args.height, "width": args.width, "fx": fx, "fy": fy, "cx": cx, "cy": cy})
+        raise UsageError("need --sequences >= 1, --frames >= 1 and an image of at least 8x8")
+    out = os.path.abspath(args.out)
+    replace = check_out(out, args.overwrite)
+    # Everything is written into a hidden sibling folder and renamed into place at the end, so
+    # --out never holds a half-written dataset or a mix of two runs.
+    parent = os.path.dirname(out)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(out)}.partial-", dir=parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would otherwise become --out's mode
+    try:
+        split = _write_dataset(tmp, kinds, args)
+        if replace:
+            old = tempfile.mkdtemp(prefix=f".{os.path.basename(out)}.old-", dir=parent)
+            os.rename(out, os.path.join(old, "data"))
+            os.rename(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            if os.path.isdir(out):
+                os.rmdir(out)  # empty, checked above
+            os.rename(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     print(f"make-data: wrote {args.sequences} sequences x {args.frames} frames to {args.out} "
           f"(train {len(split['train'])}, val {len(split['val'])}, test {len(split['test'])} frames)")
     return 0
+
+
+def _write_dataset(out: str, kinds: list[str], args) -> dict:
+    """Every sequence, split.json and intrinsics.json into `out`; returns the split."""
+    from tqdm import tqdm
+    bar = tqdm(total=args.sequences * args.frames, desc="make-data", unit="frame", disable=args.quiet)
+    for i in range(args.sequences):
+        write_sequence(out, i, kinds[i % len(kinds)], args, bar)
+    bar.close()
+    n_test = 1 if args.sequences >= 2 else 0
+    n_val = 1 if args.sequences >= 3 else 0
+    split = make_split(out, args.seed, val_sequences=n_val, test_sequences=n_test) if n_test else \
+        {"train": [], "val": [], "test": []}
+    if not n_test:   # one sequence: nothing can stay unseen; use it for everything, and say so
+        from tofjax.data.laser_tof import list_sequence
+        split["train"] = list_sequence(out, sequence_name(0, kinds[0]))
+        print(f"{PROG}: warning: one sequence only: no unseen val/test sequences", file=sys.stderr)
+    write_json(os.path.join(out, "split.json"), split)
+    fx, fy, cx, cy = intrinsics_for_size(args.height, args.width)
+    write_json(os.path.join(out, "intrinsics.json"),
+               {"height": args.height, "width": args.width, "fx": fx, "fy": fy, "cx": cx, "cy": cy})
+    return split

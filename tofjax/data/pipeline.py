@@ -18,6 +18,7 @@ import grain
 import numpy as np
 
 from tofjax.data.augment import AugmentConfig, augment
+from tofjax.data.fit import FIT_MODES, fit_maps, size_error
 from tofjax.data.laser_tof import DataError, load_split, read_entry
 from tofjax.data.sample import assemble_sample
 from tofjax.data.slam_sim import combine_tof_visual
@@ -27,9 +28,10 @@ INPUT_MODES = ("tof", "tof_visual")
 DATA_FORMATS = ("laser_tof", "nyu")
 
 
-def read_dataset_intrinsics(root: str):
-    """(K (4,) fx, fy, cx, cy, (height, width)) from <root>/intrinsics.json, or None if absent."""
-    path = os.path.join(root, "intrinsics.json")
+def read_dataset_intrinsics(root: str, name: str = "intrinsics.json"):
+    """(K (4,) fx, fy, cx, cy pixels, (height, width) they are for) from <root>/<name>, or None
+    if absent."""
+    path = os.path.join(root, name)
     if not os.path.exists(path):
         return None
     try:
@@ -43,49 +45,78 @@ def read_dataset_intrinsics(root: str):
 class LaserToFSource:
     """Records of a LASER-ToF-layout split; load(i) -> dict rgb, tof, visual, gt, K.
 
-    K comes from <root>/intrinsics.json when present (scaled if a record has another size),
+    K comes from <root>/<sequence>/intrinsics.json when present (a test set may mix cameras),
+    else <root>/intrinsics.json, each scaled if a record has another size than the file states,
     else the LASER-ToF intrinsics scaled from 640x480.
+
+    image_size (H, W): every record must have it (one-line error naming the file otherwise).
+    fit: None (sizes as they are), or "none" / "crop" / "pad" (`tofjax.data.fit`): records of any
+    size are accepted and made a multiple of 16 ("none": must already be one).
     """
 
     def __init__(self, root: str, split: str, input_mode: str = "tof", split_file: str | None = None,
-                 image_size: tuple[int, int] | None = None):
+                 image_size: tuple[int, int] | None = None, fit: str | None = None):
         if input_mode not in INPUT_MODES:
             raise DataError(f"input_mode: unknown {input_mode!r}; use one of {INPUT_MODES}")
+        if fit is not None and fit not in FIT_MODES:
+            raise DataError(f"fit: unknown {fit!r}; use one of {', '.join(FIT_MODES)}")
         path = split_file or os.path.join(root, "split.json")
         splits = load_split(path)
         if split not in splits:
             raise DataError(f"{path}: no split {split!r} (has {sorted(splits)})")
         self.root, self.input_mode, self.entries = root, input_mode, list(splits[split])
         self.image_size = None if image_size is None else tuple(int(v) for v in image_size)
+        self.fit = fit
         self.intrinsics = read_dataset_intrinsics(root)
+        self._sequence_intrinsics: dict[str, tuple | None] = {}
 
     def __len__(self) -> int:
         return len(self.entries)
 
+    def intrinsics_for(self, entry: dict):
+        """(K, (h, w)) of the entry's sequence file, else of the root's, else None."""
+        seq = os.path.normpath(entry["rgb_name"]).split(os.sep)[0]
+        if seq not in self._sequence_intrinsics:
+            own = read_dataset_intrinsics(os.path.join(self.root, seq))
+            self._sequence_intrinsics[seq] = own if own is not None else self.intrinsics
+        return self._sequence_intrinsics[seq]
+
     def load(self, i: int) -> dict:
-        rec = read_entry(self.root, self.entries[i], self.input_mode)
+        entry = self.entries[i]
+        rec = read_entry(self.root, entry, self.input_mode)
         h, w = rec["gt"].shape
+        where = os.path.join(self.root, entry["rgb_name"])
         if self.image_size is not None and (h, w) != self.image_size:
-            raise DataError(f"{os.path.join(self.root, self.entries[i]['rgb_name'])}: {h}x{w} image, "
+            raise DataError(f"{where}: {h}x{w} image, "
                             f"the config expects {self.image_size[0]}x{self.image_size[1]}")
-        if self.intrinsics is None:
+        intrinsics = self.intrinsics_for(entry)
+        if intrinsics is None:
             rec["K"] = intrinsics_for_size(h, w)
         else:
-            K, (kh, kw) = self.intrinsics
+            K, (kh, kw) = intrinsics
             rec["K"] = K * np.array([w / kw, h / kh, w / kw, h / kh])
+        if self.fit == "none" and (reason := size_error(w, h)):
+            raise DataError(f"{where}: {reason}")
+        if self.fit in ("crop", "pad"):
+            try:
+                maps, rec["K"] = fit_maps({k: rec[k] for k in ("rgb", "tof", "visual", "gt")}, rec["K"], self.fit)
+            except ValueError as e:
+                raise DataError(f"{where}: {e}") from None
+            rec.update(maps)
         return rec
 
 
 def make_source(root: str, split: str, *, data_format: str = "laser_tof", input_mode: str = "tof",
                 split_file: str | None = None, image_size: tuple[int, int] | None = None,
-                nyu_samples: int = 500, seed: int = 0):
+                nyu_samples: int = 500, seed: int = 0, fit: str | None = None):
     """The record source of one split: LASER-ToF layout, or NYUv2 .h5 files (`tofjax.data.nyu`).
 
     image_size (H, W): LASER-ToF records must have it (one-line error otherwise); NYU frames are
-    centre-cropped to it (e.g. 224x304 for the model's multiple-of-16 sizes).
+    centre-cropped to it (e.g. 224x304 for the model's multiple-of-16 sizes). fit: see
+    LaserToFSource (NYU frames are always cropped).
     """
     if data_format == "laser_tof":
-        return LaserToFSource(root, split, input_mode, split_file, image_size)
+        return LaserToFSource(root, split, input_mode, split_file, image_size, fit)
     if data_format == "nyu":
         from tofjax.data.nyu import CROP_H, CROP_W, NyuSource
 
@@ -188,7 +219,7 @@ def make_loader(root: str, split: str, *, batch_size: int, num_points: int = 200
                 num_epochs: int | None = None, worker_count: int = 0, drop_remainder: bool | None = None,
                 split_file: str | None = None, data_format: str = "laser_tof",
                 image_size: tuple[int, int] | None = None, nyu_samples: int = 500,
-                **kwargs) -> grain.IterDataset:
+                fit: str | None = None, **kwargs) -> grain.IterDataset:
     """Batches of a dataset at `root` (split JSON root/split.json by default): the LASER-ToF
     layout, or NYUv2 with data_format="nyu" (see `make_source`).
 
@@ -197,7 +228,7 @@ def make_loader(root: str, split: str, *, batch_size: int, num_points: int = 200
     (`it.get_state()` / `it.set_state(state)`).
     """
     src = make_source(root, split, data_format=data_format, input_mode=input_mode, split_file=split_file,
-                      image_size=image_size, nyu_samples=nyu_samples, seed=seed)
+                      image_size=image_size, nyu_samples=nyu_samples, seed=seed, fit=fit)
     return make_dataset(src, batch_size=batch_size, num_points=num_points, seed=seed, train=train,
                         visual_keep_fraction=visual_keep_fraction, num_epochs=num_epochs,
                         worker_count=worker_count, drop_remainder=drop_remainder, **kwargs)

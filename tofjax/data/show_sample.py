@@ -1,19 +1,24 @@
 """`tofjax show-sample DIR --index I --out X.png`: RGB | ToF-only | ToF&Visual | GT side by side.
 
 Depth panels share one colour map (turbo, 0 m to the GT's 99th percentile) with a scale bar
-in metres; sparse points are drawn slightly enlarged so they stay visible.
+in metres; sparse points are drawn slightly enlarged so they stay visible. Titles sit in a strip
+above the panels, wrapped and shrunk to fit narrow images. A ToF-only folder (no sparse_visual/)
+shows an empty ToF&Visual panel.
 """
 
 from __future__ import annotations
 
-import argparse
+import os
 import sys
 
 import cv2
 import numpy as np
 
-from tofjax.data.laser_tof import DataError, write_png
+from tofjax.commands.common import one_line_errors, parse, require
+from tofjax.data.laser_tof import DataError, visual_name, write_png
 from tofjax.data.pipeline import LaserToFSource
+
+PROG = "tofjax show-sample"
 
 
 def colorize(depth: np.ndarray, vmax: float, grow: int = 0) -> np.ndarray:
@@ -42,36 +47,80 @@ def scale_bar(width: int, vmax: float) -> np.ndarray:
     return bar
 
 
+def title_lines(text: str, width: int) -> tuple[list[str], float]:
+    """Fit a panel title into `width` pixels: one line at the normal size if it fits, else split
+    before "(" onto two lines and shrink until each line fits. Returns (lines, font scale)."""
+    def fits(lines, scale):
+        return all(cv2.getTextSize(ln, FONT, scale, 1)[0][0] <= width - 2 * MARGIN for ln in lines)
+
+    lines = [text]
+    if not fits(lines, TITLE_SCALE) and " (" in text:
+        head, tail = text.split(" (", 1)
+        lines = [head, "(" + tail]
+    scale = TITLE_SCALE
+    while scale > MIN_SCALE and not fits(lines, scale):
+        scale = round(scale - 0.05, 2)
+    return lines, scale
+
+
+FONT, TITLE_SCALE, MIN_SCALE, MARGIN, LINE_H = cv2.FONT_HERSHEY_SIMPLEX, 0.45, 0.25, 3, 14
+
+
+def title_strip(titles: list[str], width: int) -> np.ndarray:
+    """Black strip with each title above its panel (panels `width` wide), never overlapping."""
+    fitted = [title_lines(t, width) for t in titles]
+    rows = max(len(lines) for lines, _ in fitted)
+    strips = []
+    for lines, scale in fitted:
+        panel = np.zeros((rows * LINE_H + 4, width, 3), np.uint8)  # one per panel: text is clipped to it
+        for j, line in enumerate(lines):
+            cv2.putText(panel, line, (MARGIN, (j + 1) * LINE_H - 2), FONT, scale, (255, 255, 255), 1, cv2.LINE_AA)
+        strips.append(panel)
+    return np.concatenate(strips, axis=1)
+
+
 def render_sample(rec: dict) -> np.ndarray:
-    """Panels of one record (rgb, tof, visual, gt) as one BGR uint8 image."""
+    """Panels of one record (rgb, tof, visual or None, gt) as one BGR uint8 image: a title strip,
+    the panels, a scale bar."""
     gt = rec["gt"]
     vmax = float(np.percentile(gt[gt > 0], 99)) if (gt > 0).any() else 1.0
     h, w = gt.shape
     grow = max(0, int(round(w / 320)))
+    visual = rec.get("visual")
     panels = [cv2.cvtColor(rec["rgb"], cv2.COLOR_RGB2BGR), colorize(rec["tof"], vmax, grow),
-              colorize(rec["visual"], vmax, grow), colorize(gt, vmax)]
+              colorize(visual, vmax, grow) if visual is not None else np.zeros((h, w, 3), np.uint8),
+              colorize(gt, vmax)]
     titles = ["RGB", f"ToF ({int((rec['tof'] > 0).sum())} px)",
-              f"ToF&Visual ({int((rec['visual'] > 0).sum())} px)", "GT"]
-    for img, t in zip(panels, titles):
-        cv2.putText(img, t, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+              f"ToF&Visual ({int((visual > 0).sum())} px)" if visual is not None else "ToF&Visual (none)",
+              "GT"]
     row = np.concatenate(panels, axis=1)
-    return np.concatenate([row, scale_bar(row.shape[1], vmax)], axis=0)
+    return np.concatenate([title_strip(titles, w), row, scale_bar(row.shape[1], vmax)], axis=0)
 
 
+def _define(fv):
+    from absl import flags
+
+    flags.DEFINE_string("root", None, "dataset folder (LASER-ToF layout with split.json); "
+                        "may be given as the first argument", flag_values=fv)
+    flags.DEFINE_integer("index", 0, "record of the split", flag_values=fv)
+    flags.DEFINE_enum("split", "test", ("train", "val", "test"), "dataset split", flag_values=fv)
+    flags.DEFINE_string("out", None, "PNG to write", flag_values=fv)
+
+
+@one_line_errors(PROG)
 def main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="tofjax show-sample", description=__doc__.splitlines()[0])
-    p.add_argument("root", help="dataset folder (LASER-ToF layout with split.json)")
-    p.add_argument("--index", type=int, default=0)
-    p.add_argument("--split", default="test", choices=("train", "val", "test"))
-    p.add_argument("--out", required=True, help="PNG to write")
-    args = p.parse_args(argv)
-    try:
-        src = LaserToFSource(args.root, args.split, "tof_visual")
-        if not 0 <= args.index < len(src):
-            raise DataError(f"--index: {args.index} outside split {args.split!r} of {len(src)} records")
-        write_png(args.out, render_sample(src.load(args.index)))
-    except DataError as e:
-        print(f"show-sample: {e}", file=sys.stderr)
-        return 1
-    print(f"show-sample: wrote {args.out}")
+    args = parse(PROG, argv, _define, positional=("root",), doc=__doc__)
+    require(args, "root", "out")
+    src = LaserToFSource(args.root, args.split, "tof")
+    if not 0 <= args.index < len(src):
+        raise DataError(f"--index: {args.index} outside split {args.split!r} of {len(src)} records")
+    entry = src.entries[args.index]
+    visual_path = os.path.join(args.root, visual_name(entry["guide_name"]))
+    if os.path.exists(visual_path):  # a ToF-only folder has no sparse_visual/: show the rest
+        rec = LaserToFSource(args.root, args.split, "tof_visual").load(args.index)
+    else:
+        rec = src.load(args.index)
+        print(f"{PROG}: no ToF&Visual map {visual_path}; that panel stays empty", file=sys.stderr)
+    write_png(args.out, render_sample(rec))
+    print(f"{PROG}: wrote {args.out}")
     return 0

@@ -13,41 +13,49 @@ All frames are computed before anything is written, and each file is written ato
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import sys
 
 import numpy as np
+
+from tofjax.commands.common import UsageError, one_line_errors, parse, require
 
 from .io import read_map, read_poses, write_depth_png, write_ply
 from .pipeline import GT_DEFAULTS, gt_from_map, simulate_map
 from .projection import check_pose
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tofjax gt", description=__doc__.split("\n")[0])
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--map", help="point-cloud map, world frame, metres (.ply or .npy)")
-    src.add_argument("--simulate", metavar="SCENE_KIND", help="simulate LiDAR scans on a synthetic scene")
-    p.add_argument("--poses", help="camera-to-world poses (.npy (F,4,4); .txt 16/12 values a row, TUM, .log)")
-    p.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels, or an intrinsics.json with fx, fy, cx, cy")
-    p.add_argument("--height", type=int, help="image height (default: from intrinsics.json)")
-    p.add_argument("--width", type=int, help="image width (default: from intrinsics.json)")
-    p.add_argument("--out", required=True, help="sequence folder; GT goes to OUT/gt/")
-    p.add_argument("--seed", type=int, default=0, help="--simulate: scene, trajectory and noise seed")
-    p.add_argument("--frames", type=int, default=10, help="--simulate: number of poses")
-    p.add_argument("--step", type=float, default=0.25, help="--simulate: metres between poses")
-    p.add_argument("--points-per-second", type=float, default=GT_DEFAULTS["points_per_second"])
-    p.add_argument("--scans-per-pose", type=int, default=GT_DEFAULTS["scans_per_pose"])
-    p.add_argument("--range-noise", type=float, default=GT_DEFAULTS["range_noise"], help="metres")
-    p.add_argument("--save-map", help="--simulate: also write the accumulated map (.ply or .npy)")
-    p.add_argument("--window", default=GT_DEFAULTS["window"],
-                   help="min-filter window: odd integer, or auto (3 at 160 px wide, 5 at 320, 7 at 640)")
-    p.add_argument("--tau0", type=float, default=GT_DEFAULTS["tau0"], help="min-filter tolerance, metres")
-    p.add_argument("--alpha", type=float, default=GT_DEFAULTS["alpha"], help="min-filter tolerance, x depth")
-    p.add_argument("--max-depth", type=float, default=GT_DEFAULTS["max_depth"], help="metres")
-    return p
+PROG = "tofjax gt"
+
+
+def _define(fv):
+    from absl import flags
+
+    d = GT_DEFAULTS
+    flags.DEFINE_string("map", None, "point-cloud map, world frame, metres (.ply or .npy)", flag_values=fv)
+    flags.DEFINE_string("simulate", None, "SCENE_KIND: simulate LiDAR scans on a synthetic scene", flag_values=fv)
+    flags.DEFINE_string("poses", None, "camera-to-world poses (.npy (F,4,4); .txt 16/12 values a row, TUM, .log)",
+                        flag_values=fv)
+    flags.DEFINE_string("intrinsics", None, "fx,fy,cx,cy in pixels, or an intrinsics.json with fx, fy, cx, cy",
+                        flag_values=fv)
+    flags.DEFINE_integer("height", None, "image height (default: from intrinsics.json)", flag_values=fv)
+    flags.DEFINE_integer("width", None, "image width (default: from intrinsics.json)", flag_values=fv)
+    flags.DEFINE_string("out", None, "sequence folder; GT goes to OUT/gt/", flag_values=fv)
+    flags.DEFINE_integer("seed", 0, "--simulate: scene, trajectory and noise seed", flag_values=fv)
+    flags.DEFINE_integer("frames", 10, "--simulate: number of poses", flag_values=fv)
+    flags.DEFINE_float("step", 0.25, "--simulate: metres between poses", flag_values=fv)
+    flags.DEFINE_float("points_per_second", d["points_per_second"], "--simulate: LiDAR points per second",
+                       flag_values=fv)
+    flags.DEFINE_integer("scans_per_pose", d["scans_per_pose"], "--simulate: LiDAR scans per pose", flag_values=fv)
+    flags.DEFINE_float("range_noise", d["range_noise"], "--simulate: LiDAR range noise, metres", flag_values=fv)
+    flags.DEFINE_string("save_map", None, "--simulate: also write the accumulated map (.ply or .npy)",
+                        flag_values=fv)
+    flags.DEFINE_string("window", str(d["window"]),
+                        "min-filter window: odd integer, or auto (3 at 160 px wide, 5 at 320, 7 at 640)",
+                        flag_values=fv)
+    flags.DEFINE_float("tau0", d["tau0"], "min-filter tolerance, metres", flag_values=fv)
+    flags.DEFINE_float("alpha", d["alpha"], "min-filter tolerance, x depth", flag_values=fv)
+    flags.DEFINE_float("max_depth", d["max_depth"], "metres", flag_values=fv)
 
 
 def _intrinsics(arg, height, width):
@@ -134,11 +142,11 @@ def _run(args) -> str:
             f"{len(world)} map points) to {os.path.join(args.out, 'gt')}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        print(_run(args))
-    except (ValueError, OSError) as exc:
-        print(f"tofjax gt: {exc}", file=sys.stderr)
-        return 2
+@one_line_errors(PROG)
+def main(argv: list[str]) -> int:
+    args = parse(PROG, argv, _define, doc=__doc__)
+    require(args, "out")
+    if bool(args.map) == bool(args.simulate):
+        raise UsageError("give exactly one of --map MAP (a point-cloud file) or --simulate SCENE_KIND")
+    print(_run(args))
     return 0

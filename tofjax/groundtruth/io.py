@@ -119,7 +119,7 @@ def read_map(path) -> np.ndarray:
     if suffix == ".ply":
         pts = read_ply(path)
     elif suffix == ".npy":
-        arr = np.load(path, allow_pickle=False)
+        arr = _load_npy(path, "map")
         if arr.ndim != 2 or arr.shape[1] < 3:
             raise ValueError(f"{path}: expected an (M, >=3) array, got shape {arr.shape}")
         pts = arr[:, :3].astype(np.float64)
@@ -130,6 +130,16 @@ def read_map(path) -> np.ndarray:
     if not np.isfinite(pts).all():
         raise ValueError(f"{path}: the map contains non-finite points")
     return pts
+
+
+def _load_npy(path: str, what: str) -> np.ndarray:
+    """np.load with the file named in the error (numpy's own messages for a truncated or
+    garbled file do not name it)."""
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, EOFError, OSError) as exc:
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{path}: not a readable .npy {what} (truncated or corrupt? {msg})") from None
 
 
 def _quat_to_rot(qx, qy, qz, qw) -> np.ndarray:
@@ -158,7 +168,7 @@ def read_poses(path):
         raise ValueError(f"{path}: pose file not found")
     stamps = None
     if path.lower().endswith(".npy"):
-        arr = np.load(path, allow_pickle=False).astype(np.float64)
+        arr = _load_npy(path, "pose array").astype(np.float64)
         if arr.ndim != 3 or arr.shape[1:] not in ((4, 4), (3, 4)):
             raise ValueError(f"{path}: expected (F, 4, 4) or (F, 3, 4) poses, got {arr.shape}")
     else:

@@ -58,14 +58,32 @@ def load_state_dict(path: str) -> dict[str, np.ndarray]:
         except ImportError:
             raise ImportError(f"{path}: reading torch checkpoints needs torch "
                               "(pip install 'tofjax[torch]'), or export the state dict to .npz") from None
-        obj = torch.load(path, map_location="cpu", weights_only=False)
-        if isinstance(obj, dict) and "net" in obj:
-            obj = obj["net"]
-        if not isinstance(obj, dict):
-            raise ValueError(f"{path}: expected a state dict or a checkpoint dict with 'net'")
-        # DataParallel checkpoints prefix every key with "module.".
-        return {k.removeprefix("module."): v.detach().cpu().numpy() for k, v in obj.items()}
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as exc:  # truncated zip, bad pickle, ...: torch's messages omit the file
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            raise ValueError(f"{path}: not a readable torch checkpoint (truncated or corrupt? "
+                             f"{type(exc).__name__}: {msg[:160]})") from None
+        return _state_dict_of(obj, path)
     raise ValueError(f"{path}: unknown state-dict format (expected .npz, .pt or .pth)")
+
+
+def _state_dict_of(obj, path: str) -> dict[str, np.ndarray]:
+    """The tensors of a loaded torch checkpoint: obj["net"] (the reference's training
+    checkpoints) or obj itself when it is a bare state dict."""
+    if isinstance(obj, Mapping) and "net" in obj:
+        obj, where = obj["net"], f"{path}: 'net'"
+    else:
+        where = path
+    if not isinstance(obj, Mapping):
+        raise ValueError(f"{where} is a {type(obj).__name__}, not a state dict (save model.state_dict())")
+    not_tensors = [k for k, v in obj.items() if not hasattr(v, "detach")]
+    if not_tensors:
+        keys = ", ".join(sorted(map(str, obj))[:6]) + (", ..." if len(obj) > 6 else "")
+        raise ValueError(f"{where}: not a state dict of tensors and no 'net' entry "
+                         f"(keys: {keys}); expected the reference's checkpoint with 'net' or a bare state dict")
+    # DataParallel checkpoints prefix every key with "module.".
+    return {k.removeprefix("module."): v.detach().cpu().numpy() for k, v in obj.items()}
 
 
 def torch_key(collection: str, path: tuple[str, ...]) -> str:
