@@ -88,6 +88,8 @@ def test_bench_cli_tiny(tmp_path):
     assert bench.main(["--sizes", "32x48", "--points", "64", "--repeats", "1", "--out", out]) == 0
     res = json.load(open(out))
     assert res["parameters"] == 7_610_537 and res["sizes"][0]["gflops"] > 0
+    assert res["paper"] == {"row": "F", "gflops_480x640": 507.49, "parameters": 7_610_537}
+    assert 0 < res["sizes"][0]["gflops_conv_linear"] < res["sizes"][0]["gflops_paper_convention"]
 
 
 def test_bad_inputs_are_one_line_errors(demo_dir, tmp_path, capsys):
@@ -193,13 +195,6 @@ def _tiny_eval(demo_dir, tmp_path, data_root, *extra):
                           "--out", str(tmp_path / "report"), "--progress=false", *extra])
 
 
-def test_eval_runs_at_any_multiple_of_16(demo_dir, tiny_dataset, tmp_path):
-    # The demo run trained at 32x48; the tiny dataset is 48x64.
-    assert _tiny_eval(demo_dir, tmp_path, tiny_dataset) == 0
-    res = json.load(open(tmp_path / "report" / "test_tof" / "metrics.json"))
-    assert np.isfinite(res["results"]["model"]["metrics"]["rmse"])
-
-
 def test_eval_fit_pad_for_other_sizes(demo_dir, tmp_path, capsys):
     from tofjax.data import make_data
 
@@ -211,7 +206,9 @@ def test_eval_fit_pad_for_other_sizes(demo_dir, tmp_path, capsys):
     assert _tiny_eval(demo_dir, tmp_path, odd, "--fit", "pad") == 0
 
 
-def test_eval_all_skips_protocols_without_inputs(demo_dir, tiny_dataset, tmp_path, capsys):
+def test_eval_any_multiple_of_16_and_all_skips_protocols_without_inputs(demo_dir, tiny_dataset, tmp_path,
+                                                                         capsys):
+    # The demo run trained at 32x48; the tiny dataset is 48x64 (refused before: "config expects").
     tof_only = str(tmp_path / "tof_only")
     shutil.copytree(tiny_dataset, tof_only)
     for seq in os.listdir(tof_only):
@@ -221,6 +218,8 @@ def test_eval_all_skips_protocols_without_inputs(demo_dir, tiny_dataset, tmp_pat
     assert "skipped tof_visual, slam50, slam20, slam0" in captured.err and "sparse_visual" in captured.err
     assert "| model |" in captured.out
     assert sorted(os.listdir(tmp_path / "report")) == ["test_tof"]
+    res = json.load(open(tmp_path / "report" / "test_tof" / "metrics.json"))
+    assert np.isfinite(res["results"]["model"]["metrics"]["rmse"])
     # Asked for by name, a protocol without inputs is an error, before anything is evaluated.
     assert _tiny_eval(demo_dir, tmp_path, tof_only, "--protocol", "tof_visual") == 2
     assert "sparse_visual" in _one_error(capsys, "tofjax eval")

@@ -65,14 +65,34 @@ def test_nonfinite_step_is_skipped_or_stops(tmp_path):
         _train(tmp_path / "stop", 2, records=records, on_nonfinite="stop")
 
 
-def test_learning_rate_schedule():
+def test_learning_rate_schedule_is_the_references():
+    # torch reference, S = 4 warm-up batches: lr * cnt / (S + 1) for cnt = 1..4, then MultiStepLR
+    # keeps the last warm-up value lr * 4 / 5 and halves it after epochs 2 and 3.
     cfg = tiny_config()
     cfg.optim.learning_rate, cfg.optim.warmup_epochs, cfg.optim.decay_epochs = 1.0, 1.0, (2, 3)
+    assert cfg.optim.schedule == "reference"
+    lr = train.learning_rate_fn(cfg, steps_per_epoch=4)
+    got = [float(lr(s)) for s in range(14)]
+    np.testing.assert_allclose(got[:6], [0.2, 0.4, 0.6, 0.8, 0.8, 0.8], rtol=1e-6)
+    np.testing.assert_allclose(got[7:9], [0.8, 0.4], rtol=1e-6)  # halved from epoch 3 (step 8)
+    np.testing.assert_allclose(got[12:], [0.2, 0.2], rtol=1e-6)
+    # The fixture's first step: lr 1.5e-4 / (100 + 1).
+    cfg.optim.learning_rate = 1.5e-4
+    assert float(train.learning_rate_fn(cfg, 100)(0)) == pytest.approx(1.4851485e-6, rel=1e-6)
+
+
+def test_learning_rate_schedule_linear_warmup():
+    cfg = tiny_config()
+    cfg.optim.learning_rate, cfg.optim.warmup_epochs, cfg.optim.decay_epochs = 1.0, 1.0, (2, 3)
+    cfg.optim.schedule = "linear_warmup"
     lr = train.learning_rate_fn(cfg, steps_per_epoch=4)
     got = [float(lr(s)) for s in range(14)]
     np.testing.assert_allclose(got[:5], [0.25, 0.5, 0.75, 1.0, 1.0])
-    np.testing.assert_allclose(got[7:9], [1.0, 0.5])  # halved from epoch 3 (step 8)
+    np.testing.assert_allclose(got[7:9], [1.0, 0.5])
     np.testing.assert_allclose(got[12:], [0.25, 0.25])
+    cfg.optim.schedule = "cosine"
+    with pytest.raises(ValueError, match="optim.schedule"):
+        train.learning_rate_fn(cfg, 4)
 
 
 def test_four_fake_devices_match_one(tmp_path):
@@ -88,7 +108,7 @@ def test_four_fake_devices_match_one(tmp_path):
 
 
 @pytest.mark.parametrize("name,arg", [("laser_tof", None), ("nyu", None), ("synthetic_demo", None),
-                                      ("ablation", "A"), ("ablation", "F")])
+                                      ("ablation", "A"), ("ablation", "F"), ("ablation", "F_sparse_to_dense")])
 def test_configs_load_and_match_the_paper(name, arg):
     from standin import load_config
 
@@ -159,3 +179,30 @@ def test_compilation_cache_is_on_by_default(tmp_path):
             "import jax\nprint(jax.config.jax_compilation_cache_dir)\n")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.stdout.strip() == os.path.join(str(tmp_path), ".cache", "tofjax", "xla"), out.stderr
+
+
+def test_paper_recipe_switches_at_the_right_global_steps(tmp_path):
+    """The paper's 80-epoch recipe with one step per epoch: the log shows the multi-scale loss
+    weights switch after epochs 60 and 75 and the rate halve after epochs 28, 36, 48, 60, 72."""
+    from standin import load_config
+
+    paper = load_config("laser_tof")
+    cfg = tiny_config(num_train_steps=80, steps_per_epoch=1, num_epochs=80, log_every_steps=1,
+                      checkpoint_every_steps=1000)
+    cfg.optim = paper.optim
+    cfg.loss.scale_weights = paper.loss.scale_weights
+    train.train_and_evaluate(cfg, str(tmp_path), model=TinyNet(), progress=False,
+                             loader_fn=loader_fn_for(make_records(4, 16, 24, 8)))
+    rows = {r["step"]: r for r in read_jsonl(os.path.join(tmp_path, "train.jsonl"))}
+    assert sorted(rows) == list(range(1, 81)) and all(r["finite"] for r in rows.values())
+    weights = {s: (r["w_full"], r["w_half"], r["w_quarter"]) for s, r in rows.items()}
+    assert {weights[s] for s in range(1, 61)} == {(0.8, 0.16, 0.04)}
+    assert {weights[s] for s in range(61, 76)} == {(0.9, 0.08, 0.02)}
+    assert {weights[s] for s in range(76, 81)} == {(1.0, 0.0, 0.0)}
+    # Warm-up is the first epoch (one step): lr * 1 / 2, kept, then halved from epochs 29, 37, ...
+    base = 1.5e-4 * 1 / 2
+    expected = {s: base * 0.5 ** sum(s > e for e in (28, 36, 48, 60, 72)) for s in range(1, 81)}
+    np.testing.assert_allclose([rows[s]["lr"] for s in range(1, 81)],
+                               [expected[s] for s in range(1, 81)], rtol=1e-6)
+    assert rows[28]["lr"] == pytest.approx(base) and rows[29]["lr"] == pytest.approx(base / 2)
+    assert rows[73]["lr"] == pytest.approx(base / 32)

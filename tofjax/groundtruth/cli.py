@@ -21,6 +21,7 @@ import numpy as np
 from tofjax.commands.common import UsageError, one_line_errors, parse, require
 
 from .io import read_map, read_poses, write_depth_png, write_ply
+from .occlusion import OCCLUSION_FILTERS, check_occlusion_filter
 from .pipeline import GT_DEFAULTS, gt_from_map, simulate_map
 from .projection import check_pose
 
@@ -50,11 +51,15 @@ def _define(fv):
     flags.DEFINE_float("range_noise", d["range_noise"], "--simulate: LiDAR range noise, metres", flag_values=fv)
     flags.DEFINE_string("save_map", None, "--simulate: also write the accumulated map (.ply or .npy)",
                         flag_values=fv)
+    # A plain string, not an enum: a bad name gets the same one-line error as every other bad input.
+    flags.DEFINE_string("occlusion_filter", d["occlusion_filter"],
+                        f"{' or '.join(OCCLUSION_FILTERS)}: 'tolerance' keeps or removes each pixel "
+                        "(--tau0/--alpha), 'min' is the paper's plain windowed minimum", flag_values=fv)
     flags.DEFINE_string("window", str(d["window"]),
                         "min-filter window: odd integer, or auto (3 at 160 px wide, 5 at 320, 7 at 640)",
                         flag_values=fv)
-    flags.DEFINE_float("tau0", d["tau0"], "min-filter tolerance, metres", flag_values=fv)
-    flags.DEFINE_float("alpha", d["alpha"], "min-filter tolerance, x depth", flag_values=fv)
+    flags.DEFINE_float("tau0", d["tau0"], "'tolerance' filter: absolute tolerance, metres", flag_values=fv)
+    flags.DEFINE_float("alpha", d["alpha"], "'tolerance' filter: relative tolerance, x depth", flag_values=fv)
     flags.DEFINE_float("max_depth", d["max_depth"], "metres", flag_values=fv)
 
 
@@ -91,7 +96,9 @@ def _run(args) -> str:
             window = int(window)
         except ValueError:
             raise ValueError(f"--window: expected an odd integer or 'auto', got {window!r}") from None
-    filt = dict(window=window, tau0=args.tau0, alpha=args.alpha, max_depth=args.max_depth)
+    check_occlusion_filter(args.occlusion_filter, "--occlusion-filter")
+    filt = dict(occlusion_filter=args.occlusion_filter, window=window, tau0=args.tau0, alpha=args.alpha,
+                max_depth=args.max_depth)
     stamps = None
     if args.map:
         if not args.poses:
@@ -138,8 +145,8 @@ def _run(args) -> str:
             else:
                 write_ply(args.save_map, world)
     dens = float((gts > 0).mean())
-    return (f"tofjax gt: wrote {len(gts)} GT frames ({h}x{w}, mean density {dens:.3f}, "
-            f"{len(world)} map points) to {os.path.join(args.out, 'gt')}")
+    return (f"tofjax gt: wrote {len(gts)} GT frames ({h}x{w}, {args.occlusion_filter} filter, "
+            f"mean density {dens:.3f}, {len(world)} map points) to {os.path.join(args.out, 'gt')}")
 
 
 @one_line_errors(PROG)
