@@ -89,7 +89,7 @@ def test_resume_with_changed_fields_is_refused_unless_allowed(tmp_path, capsys):
     records = make_records(8, 16, 24, 8)
     run = lambda steps, allow=False, **o: train.train_and_evaluate(  # noqa: E731
         tiny_config(num_train_steps=steps, **o), str(tmp_path), model=TinyNet(), progress=False,
-        loader_fn=loader_fn_for(records), allow_config_change=allow)
+        loader_fn=loader_fn_for(records), **({"allow_config_change": True} if allow else {}))
     run(1)
     with pytest.raises(checkpointing.CheckpointError, match=r"optim.learning_rate, seed.*--allow_config_change"):
         run(2, **{"optim.learning_rate": 0.02, "seed": 5})

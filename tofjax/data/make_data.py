@@ -143,7 +143,7 @@ def main(argv: list[str]) -> int:
             os.rename(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    print(f"make-data: wrote {args.sequences} sequences x {args.frames} frames to {args.out} "
+    print(f"{PROG}: wrote {args.sequences} sequences x {args.frames} frames to {args.out} "
           f"(train {len(split['train'])}, val {len(split['val'])}, test {len(split['test'])} frames)")
     return 0
 
