@@ -250,11 +250,11 @@ def test_resume_with_another_learning_rate_is_refused(demo_dir, capsys):
     assert sorted(os.listdir(os.path.join(run, "checkpoints"))) == before
 
 
-COMMAND_ARGS = {  # a valid-looking command line per subcommand (parity keeps its own parser)
+COMMAND_ARGS = {  # a valid-looking command line per subcommand
     "make-data": ["--out", "x"], "show-sample": ["x", "--out", "y.png"], "gt": ["--simulate", "hall"],
     "train": ["--config", os.path.join(REPO, "experiments", "configs", "synthetic_demo.py")],
     "eval": ["--workdir", "w"], "predict": ["--workdir", "w"], "convert": ["--torch", "t.npz"],
-    "bench": [], "demo": [],
+    "bench": [], "demo": [], "parity": ["--state_dict", "s.npz", "--io", "io.npz"],
 }
 
 
@@ -331,11 +331,11 @@ def test_readme_your_own_camera_section_and_its_flags():
     for word in ("millimetres", "intrinsics.json", "multiple of 16", "--fit", "tofjax convert",
                  "aligned", "synthetic"):
         assert word in section, word
-    # Every flag the README's command lines use exists (parity keeps its own parser).
+    # Every flag the README's command lines use exists.
     commands = re.findall(r"^tofjax (\S+)(.*(?:\\\n.*)*)", text.replace("\r", ""), flags=re.M)
     assert len(commands) > 10
     for name, rest in commands:
-        if name not in COMMANDS or name == "parity":
+        if name not in COMMANDS:
             continue
         fv = flags.FlagValues()
         importlib.import_module(COMMANDS[name][0])._define(fv)

@@ -1,19 +1,21 @@
 """`tofjax parity`: run converted reference weights on a reference forward pass and compare.
 
-    tofjax parity --state-dict S.npz --io IO.npz [--reference-knn] [--atol A] [--rtol R]
-    tofjax parity --state-dict S.npz --io IO.npz --train-step TS.npz [--all-tensors]
+    tofjax parity --state_dict S.npz --io IO.npz [--reference_knn] [--atol A] [--rtol R]
+    tofjax parity --state_dict S.npz --io IO.npz --train_step TS.npz [--all_tensors]
+
+(hyphenated spellings such as --state-dict work too)
 
 IO.npz is the fixture format of `shared/reference/fixtures/README.md` (NCHW float32): inputs
 rgb, dep, pc (B, 8, N); any of enc_0..enc_4, branch3d, pred_init, pred_2, pred_4, guide, conf,
-pred; optionally knn_idx_1..3 (B, N, k). One row per tensor present; exit status 1 when any fails. With --train-step, one training step
+pred; optionally knn_idx_1..3 (B, N, k). One row per tensor present; exit status 1 when any fails. With --train_step, one training step
 is checked instead (see `tofjax.interop.train_parity`).
 
 Tolerances: a tensor passes when |ours - ref| <= atol * max(1, max|ref|) + rtol * |ref| everywhere
-(atol 1e-4 for intermediates, --pred-atol 1e-3 for pred, whose offsets and affinities the
+(atol 1e-4 for intermediates, --pred_atol 1e-3 for pred, whose offsets and affinities the
 reference rounds to float16).
 
 kNN: the first EdgeConv sees raw pixel offsets, so float32 ties at the k-th distance are common
-and which tied neighbour wins depends on summation order. With --reference-knn the reference's
+and which tied neighbour wins depends on summation order. With --reference_knn the reference's
 indices are fed in and every tensor is checked. Without it tofjax's own kNN runs: each layer's
 neighbour sets are compared with the reference's on the same layer inputs (taken from a run fed
 with the reference's earlier choices), a differing set passes only when every swapped neighbour
@@ -23,11 +25,11 @@ ties with the k-th distance within float32 rounding of the reference's formula (
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 
 import numpy as np
+
+from tofjax.commands.common import CheckFailed, UsageError, one_line_errors, parse, require
 
 TENSORS = ("enc_0", "enc_1", "enc_2", "enc_3", "enc_4", "branch3d", "pred_init", "pred_2",
            "pred_4", "guide", "conf", "pred")
@@ -112,52 +114,48 @@ def knn_agreement(features: np.ndarray, ref_idx: np.ndarray, k: int) -> tuple[in
     return differ, not_tie
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tofjax parity", description=__doc__.split("\n\n")[0])
-    p.add_argument("--state-dict", required=True, help="reference weights (.npz keyed by torch names, or .pt/.pth)")
-    p.add_argument("--io", required=True, help="reference forward pass (.npz, fixture format)")
-    p.add_argument("--reference-knn", action="store_true", help="feed the reference's kNN indices")
-    p.add_argument("--atol", type=float, default=1e-4, help="intermediates: tolerance x max(1, max|ref|)")
-    p.add_argument("--rtol", type=float, default=0.0, help="extra tolerance relative to |ref|")
-    p.add_argument("--pred-atol", type=float, default=1e-3, help="tolerance for pred")
-    p.add_argument("--train-step", default=None,
-                   help="check one training step against this reference fixture (.npz; its _fp64 "
-                        "twin beside it is read when present) instead of the forward pass")
-    p.add_argument("--all-tensors", action="store_true",
-                   help="--train-step: print every tensor's verdict, not only the failures")
-    return p
+def _define(fv):
+    from absl import flags
+
+    flags.DEFINE_string("state_dict", None, "reference weights (.npz keyed by torch names, or .pt/.pth)",
+                        flag_values=fv)
+    flags.DEFINE_string("io", None, "reference forward pass (.npz, fixture format)", flag_values=fv)
+    flags.DEFINE_bool("reference_knn", False, "feed the reference's kNN indices", flag_values=fv)
+    flags.DEFINE_float("atol", 1e-4, "intermediates: tolerance x max(1, max|ref|)", flag_values=fv)
+    flags.DEFINE_float("rtol", 0.0, "extra tolerance relative to |ref|", flag_values=fv)
+    flags.DEFINE_float("pred_atol", 1e-3, "tolerance for pred", flag_values=fv)
+    flags.DEFINE_string("train_step", None,
+                        "check one training step against this reference fixture (.npz; its _fp64 "
+                        "twin beside it is read when present) instead of the forward pass",
+                        flag_values=fv)
+    flags.DEFINE_bool("all_tensors", False,
+                      "--train_step: print every tensor's verdict, not only the failures", flag_values=fv)
 
 
+@one_line_errors("tofjax parity")
 def main(argv: list[str]) -> int:
-    args = _parser().parse_args(argv)
+    args = parse("tofjax parity", argv, _define, doc=__doc__)
+    require(args, "state_dict", "io")
     if args.train_step is not None:
         from tofjax.interop import train_parity
 
-        try:
-            ok = train_parity.run(args.state_dict, args.io, args.train_step, verbose=args.all_tensors)
-        except (OSError, ValueError, ImportError, FloatingPointError) as exc:
-            print(f"tofjax parity: {exc}", file=sys.stderr)
-            return 2
-        return 0 if ok else 1
-    try:
-        from tofjax.interop.torch_convert import load_reference_variables
-        from tofjax.models.toformer import check_input_size, model_config
+        if not train_parity.run(args.state_dict, args.io, args.train_step, verbose=args.all_tensors):
+            raise CheckFailed("the training step does not match the reference (rows marked FAIL)")
+        return 0
+    from tofjax.interop.torch_convert import load_reference_variables
+    from tofjax.models.toformer import check_input_size, model_config
 
-        io = load_io(args.io)
-        batch = io_to_batch(io)
-        check_input_size(*batch["rgb"].shape[1:3])
-        cfg = model_config()
-        if "knn_idx_1" in io:  # a reference run with another k: match it
-            cfg.knn_k = int(io["knn_idx_1"].shape[-1])
-        variables = load_reference_variables(args.state_dict, cfg)
-    except (OSError, ValueError, ImportError) as exc:
-        print(f"tofjax parity: {exc}", file=sys.stderr)
-        return 2
+    io = load_io(args.io)
+    batch = io_to_batch(io)
+    check_input_size(*batch["rgb"].shape[1:3])
+    cfg = model_config()
+    if "knn_idx_1" in io:  # a reference run with another k: match it
+        cfg.knn_k = int(io["knn_idx_1"].shape[-1])
+    variables = load_reference_variables(args.state_dict, cfg)
 
     have_knn = all(k in io for k in KNN_KEYS)
     if args.reference_knn and not have_knn:
-        print(f"tofjax parity: {args.io}: --reference-knn needs {list(KNN_KEYS)}", file=sys.stderr)
-        return 2
+        raise UsageError(f"{args.io}: --reference_knn needs {list(KNN_KEYS)}")
     fed = run_model(variables, cfg, batch, tuple(io[k] for k in KNN_KEYS)) if have_knn else None
     ours = fed if args.reference_knn else run_model(variables, cfg, batch)
 
@@ -188,4 +186,6 @@ def main(argv: list[str]) -> int:
     for name, a, r, s in rows:
         print(f"{name:<10} {a:>18} {r:>20}  {s}")
     print("PASS" if all_ok else "FAIL")
-    return 0 if all_ok else 1
+    if not all_ok:
+        raise CheckFailed("the forward pass does not match the reference (rows marked FAIL)")
+    return 0
