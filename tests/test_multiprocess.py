@@ -30,7 +30,11 @@ def _train_cmd(workdir, root, *extra):
             "--config.data.num_points=32", "--config.batch_size=4", "--config.num_train_steps=4",
             "--config.eval_every_epochs=0", "--config.log_every_steps=1",
             "--config.checkpoint_every_steps=2", "--config.keep_checkpoints=3", "--progress=false",
-            *extra]
+            # Another device layout sums the gradients in another order, and AdamW's first steps
+            # move every weight by ~lr * sign(g): where g is float32 noise around 0 the sign, so
+            # ~2 lr, differs. A small rate keeps that chaos under the 1e-6 comparison; a wrong
+            # batch assembly or statistic changes the first step's loss by percents.
+            "--config.optim.learning_rate=1e-6", *extra]
 
 
 def _env(devices: int) -> dict:
@@ -66,7 +70,7 @@ def test_two_processes_equal_one_and_resume_in_one(tiny_dataset, tmp_path):
     assert sorted(a) == sorted(b) == [1, 2, 3, 4]
     for step in a:
         assert b[step] == pytest.approx(a[step], rel=1e-6), (step, a, b)
-    assert not os.path.exists(two / "val.jsonl") or True  # logs: process 0 only (one file, one row a step)
+    # Logs from process 0 only: one row a step, not one per process.
     assert [r["step"] for r in read_jsonl(os.path.join(two, "train.jsonl"))] == [1, 2, 3, 4]
 
     # The 2-process checkpoint of step 2, resumed by one process with 4 devices.
