@@ -50,8 +50,9 @@ def _run(cmds, devices: int):
     finally:
         for p in procs:
             p.kill()
-    for p, out in zip(procs, outs):
-        assert p.returncode == 0, out[-3000:]
+    failed = [f"process {i} (exit {p.returncode}):\n{out[-2500:]}"
+              for i, (p, out) in enumerate(zip(procs, outs)) if p.returncode != 0]
+    assert not failed, "\n".join(failed)
     return outs
 
 
