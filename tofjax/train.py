@@ -323,7 +323,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
                 pending = []
                 if bad:
                     skipped += len(bad)
-                    msg = f"step(s) {', '.join(map(str, bad))}: non-finite loss or gradient"
+                    msg = f"step {', '.join(map(str, bad))}: non-finite loss or gradient"
                     if config.on_nonfinite == "stop":
                         raise NonFiniteError(msg + "; stopping (config.on_nonfinite='stop')")
                     log.warning("%s; update skipped (%d so far)", msg, skipped)
