@@ -45,6 +45,18 @@ def _cluster_detected() -> bool:
                                           "OMPI_COMM_WORLD_SIZE", "JAX_COORDINATOR_ADDRESS"))
 
 
+def barrier(name: str, timeout_s: float = 1800.0) -> None:
+    """Wait until every process reaches `name` (the coordination service's barrier; a no-op in
+    one process). Placed after each first compile: gloo gives a collective's peers only 30 s
+    to arrive, and one process may compile minutes longer than another (a compilation-cache
+    hit in one, a slower core in the other)."""
+    if jax.process_count() == 1:
+        return
+    from orbax.checkpoint import multihost
+
+    multihost.get_barrier_sync_fn()(key=f"tofjax/{name}", timeout_ms=int(timeout_s * 1000))
+
+
 def is_primary() -> bool:
     """Process 0 writes logs, progress bars, reports and TensorBoard."""
     return jax.process_index() == 0

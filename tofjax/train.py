@@ -313,8 +313,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
             epoch = step // spe
             scale_weights = losses.scale_weights_for_epoch(epoch, sched)
             weights = jnp.asarray(scale_weights, jnp.float32)
-            with compiling("the train step") if step == start else contextlib.nullcontext():
-                state, m = p_train(state, batch, weights, jax.random.fold_in(dropout_base, step))
+            step_key = jax.random.fold_in(dropout_base, step)
+            if step == start:  # compiled ahead, then every process waits for the slowest
+                with compiling("the train step"):
+                    p_train = p_train.lower(state, batch, weights, step_key).compile()
+                parallel.barrier("train step compiled")
+            state, m = p_train(state, batch, weights, step_key)
             pending.append(m["finite"])
             done = step + 1
             log_now = done % config.log_every_steps == 0 or done == total
