@@ -39,7 +39,7 @@ def shared_dir() -> Path:
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory) -> str:
     """4 sequences x 3 frames at 48x64 in the LASER-ToF layout, written by `tofjax make-data`."""
-    from tofjax.data import make_data
+    from tofjax.commands import make_data
 
     out = tmp_path_factory.mktemp("ds") / "tiny"
     assert make_data.main(["--out", str(out), "--seed", "3", "--sequences", "4", "--frames", "3",

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tofjax import bench, demo
+from tofjax.commands import bench, demo
 from tofjax.commands import convert, eval as eval_cmd, predict, train as train_cmd
 
 from standin import REPO
@@ -196,7 +196,7 @@ def _tiny_eval(demo_dir, tmp_path, data_root, *extra):
 
 
 def test_eval_fit_pad_for_other_sizes(demo_dir, tmp_path, capsys):
-    from tofjax.data import make_data
+    from tofjax.commands import make_data
 
     odd = str(tmp_path / "odd")   # 40x56: padded to 48x64
     assert make_data.main(["--out", odd, "--sequences", "2", "--frames", "1", "--height", "40",

@@ -1,6 +1,7 @@
 """Training across processes (jax.distributed, gloo on CPU): 2 processes x 2 devices equal
-1 process x 4 devices on the same global batches, and the 2-process checkpoint resumes in one
-process on the same curve. The real model and loader at a tiny size."""
+1 process x 4 devices on the same global batches, validation included (each process scores its
+part of every batch, the last one padded), and the 2-process checkpoint resumes in one process
+on the same curve. The real model and loader at a tiny size."""
 
 from __future__ import annotations
 
@@ -28,7 +29,8 @@ def _train_cmd(workdir, root, *extra):
     return [sys.executable, "-m", "tofjax", "train", "--config", CONFIG, "--workdir", str(workdir),
             f"--config.data.root={root}", "--config.data.height=48", "--config.data.width=64",
             "--config.data.num_points=32", "--config.batch_size=4", "--config.num_train_steps=4",
-            "--config.eval_every_epochs=0", "--config.log_every_steps=1",
+            # Validation once, at the last step (3 frames: the last global batch of 4 is padded).
+            "--config.eval_every_epochs=1000", "--config.log_every_steps=1",
             "--config.checkpoint_every_steps=2", "--config.keep_checkpoints=3", "--progress=false",
             # Another device layout sums the gradients in another order, and AdamW's first steps
             # move every weight by ~lr * sign(g): where g is float32 noise around 0 the sign, so
@@ -60,6 +62,12 @@ def _losses(workdir):
     return {r["step"]: r["loss"] for r in read_jsonl(os.path.join(workdir, "train.jsonl"))}
 
 
+def _validation(workdir):
+    rows = read_jsonl(os.path.join(workdir, "val.jsonl"))
+    assert [r["step"] for r in rows] == [4], rows
+    return {k: v for k, v in rows[0].items() if k not in ("step", "time")}
+
+
 @pytest.mark.slow
 def test_two_processes_equal_one_and_resume_in_one(tiny_dataset, tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
@@ -73,6 +81,10 @@ def test_two_processes_equal_one_and_resume_in_one(tiny_dataset, tmp_path):
         assert b[step] == pytest.approx(a[step], rel=1e-6), (step, a, b)
     # Logs from process 0 only: one row a step, not one per process.
     assert [r["step"] for r in read_jsonl(os.path.join(two, "train.jsonl"))] == [1, 2, 3, 4]
+    va, vb = _validation(one), _validation(two)
+    assert sorted(va) == sorted(vb) and va
+    for name in va:
+        assert vb[name] == pytest.approx(va[name], rel=1e-5, abs=1e-7), (name, va, vb)
 
     # The 2-process checkpoint of step 2, resumed by one process with 4 devices.
     resumed = tmp_path / "resumed"

@@ -13,16 +13,16 @@ import importlib
 import sys
 
 COMMANDS = {
-    "parity": ("tofjax.interop.parity", "compare the converted model against a torch reference forward pass"),
-    "make-data": ("tofjax.data.make_data", "write a synthetic LASER-ToF-layout dataset"),
-    "show-sample": ("tofjax.data.show_sample", "render RGB | ToF | ToF&Visual | GT of one sample"),
-    "gt": ("tofjax.groundtruth.cli", "build reconstruction-based ground truth from a point-cloud map"),
+    "parity": ("tofjax.commands.parity", "compare the converted model against a torch reference forward pass"),
+    "make-data": ("tofjax.commands.make_data", "write a synthetic LASER-ToF-layout dataset"),
+    "show-sample": ("tofjax.commands.show_sample", "render RGB | ToF | ToF&Visual | GT of one sample"),
+    "gt": ("tofjax.commands.gt", "build reconstruction-based ground truth from a point-cloud map"),
     "train": ("tofjax.commands.train", "train a model from an ml_collections config"),
     "eval": ("tofjax.commands.eval", "evaluate a checkpoint under a protocol"),
     "predict": ("tofjax.commands.predict", "complete one RGB + sparse depth pair, or folders of them"),
     "convert": ("tofjax.commands.convert", "turn a reference torch checkpoint into an orbax checkpoint"),
-    "bench": ("tofjax.bench", "parameters, FLOPs, compile time, latency and memory"),
-    "demo": ("tofjax.demo", "synthetic data -> short training -> evaluation report"),
+    "bench": ("tofjax.commands.bench", "parameters, FLOPs, compile time, latency and memory"),
+    "demo": ("tofjax.commands.demo", "synthetic data -> short training -> evaluation report"),
 }
 
 

@@ -8,9 +8,7 @@ same metric code; `evaluate_workdir` restores a checkpoint and writes the report
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import json
 import os
 from typing import Callable, Sequence
 
@@ -20,6 +18,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from tofjax import baselines, checkpointing, metrics, parallel
+from tofjax.builders import abstract_train_state, build_model, data_source_kwargs, default_loader_fn
 from tofjax.logging_utils import compiling
 
 # protocol -> (loader input_mode, visual_keep_fraction)
@@ -37,26 +36,29 @@ PROTOCOLS = {
 EVAL_SEED = 0
 
 
-def default_loader_fn() -> Callable:
-    from tofjax.data.pipeline import make_loader
-
-    return make_loader
+def eval_step(variables: dict, batch: dict, *, model, max_depth: float) -> dict:
+    """Inference + metrics. Returns pred (B,H,W,1), per-sample metrics {name: (B,)} and the
+    REL-by-range sums/counts (B, nbins) of each sample (per sample, so that each process can add
+    up its own samples)."""
+    pred = model.apply(variables, batch, train=False)["pred"]
+    per = metrics.per_sample_metrics(pred, batch["gt"], max_depth)
+    sums, counts = jax.vmap(lambda p, g: metrics.rel_by_range(p[None], g[None], max_depth))(pred, batch["gt"])
+    return {"pred": pred, "per_sample": per, "range_sums": sums, "range_counts": counts}
 
 
 def make_eval_loader(config, split: str, protocol: str, loader_fn: Callable | None = None,
                      batch_size: int | None = None, source_overrides: dict | None = None):
     """The deterministic (no augmentation, one epoch, no dropped remainder) loader of a split.
 
-    source_overrides replace entries of train.data_source_kwargs(config), e.g.
+    source_overrides replace entries of builders.data_source_kwargs(config), e.g.
     {"image_size": None, "fit": "crop"} to take records of any size (see `any_size_source`).
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; known: {', '.join(PROTOCOLS)}")
-    from tofjax.train import data_source_kwargs
-
     input_mode, keep = PROTOCOLS[protocol]
     loader_fn = loader_fn or default_loader_fn()
-    return loader_fn(config.data.root, split, batch_size=batch_size or config.eval_batch_size,
+    batch_size = parallel.local_batch_size(batch_size or config.eval_batch_size)  # this process's part
+    return loader_fn(config.data.root, split, batch_size=batch_size,
                      num_points=config.data.num_points, seed=EVAL_SEED, train=False,
                      input_mode=input_mode, visual_keep_fraction=keep, num_epochs=1,
                      worker_count=config.data.worker_count, drop_remainder=False,
@@ -100,14 +102,12 @@ class Evaluator:
 
     def __init__(self, config: ml_collections.ConfigDict, model=None, mesh=None,
                  loader_fn: Callable | None = None, source_overrides: dict | None = None):
-        from tofjax.train import eval_step  # late: train imports this module's users
-
         self.config = config
         self.model = model
         self.mesh = mesh or parallel.make_mesh()
         self.loader_fn = loader_fn
         self.source_overrides = source_overrides
-        self._compiled_shapes: set = set()
+        self._eval_for: dict = {}  # image shape -> the compiled evaluation step
         self.max_depth = float(config.model.max_depth)
         rep, bsh = parallel.replicated(self.mesh), parallel.batch_sharding(self.mesh)
         if model is not None:
@@ -129,9 +129,12 @@ class Evaluator:
                                                                     source_overrides=self.source_overrides)
         accs = {m: metrics.MetricAccumulator(self.max_depth) for m in methods}
         panels: dict[str, list] = {}
-        n_dev = self.mesh.devices.size
+        # Several processes: each loads and scores its own part of every global batch (the
+        # loader pads the last one so that all run as many batches); the sums meet at the end.
+        n_dev = len(self.mesh.local_devices)
         full = 0  # the loader's batch size, taken from its first batch
-        bar = tqdm(loader, desc=f"eval {split}/{protocol}", disable=not progress, leave=False)
+        bar = tqdm(loader, desc=f"eval {split}/{protocol}", disable=not (progress and parallel.is_primary()),
+                   leave=False)
         for i, batch in enumerate(bar):
             if 0 <= max_batches <= i:
                 break
@@ -143,18 +146,22 @@ class Evaluator:
             preds = {}
             for m in methods:
                 if m == "model":
-                    shape = padded["rgb"].shape
-                    with contextlib.nullcontext() if shape in self._compiled_shapes else \
-                            compiling(f"the evaluation step for {shape[1]}x{shape[2]} images"):
-                        out = self._eval(variables, parallel.shard_batch(padded, self.mesh))
-                    self._compiled_shapes.add(shape)
-                    per, sums, counts = out["per_sample"], out["range_sums"], out["range_counts"]
-                    preds[m] = np.asarray(out["pred"])
+                    shape, inputs = padded["rgb"].shape, parallel.shard_batch(padded, self.mesh)
+                    if shape not in self._eval_for:  # compiled ahead; every process waits for the slowest
+                        with compiling(f"the evaluation step for {shape[1]}x{shape[2]} images"):
+                            self._eval_for[shape] = self._eval.lower(variables, inputs).compile()
+                        parallel.barrier(f"evaluation step {shape} compiled")
+                    out = self._eval_for[shape](variables, inputs)
+                    per = {k: parallel.local_rows(v) for k, v in out["per_sample"].items()}
+                    sums, counts = (parallel.local_rows(out[k]).sum(0) for k in ("range_sums", "range_counts"))
+                    preds[m] = parallel.local_rows(out["pred"])
                 else:
                     preds[m] = baselines.run_baseline(m, padded["sparse_depth"])
                     per, sums, counts = self._score(preds[m], padded["gt"])
                 accs[m].add(per, sums, counts)
             _collect_panels(panels, batch, preds, num_panels)
+        for acc in accs.values():
+            acc.merge_across_processes()
         results = {m: acc.result() for m, acc in accs.items()}
         return results, {k: np.stack(v) for k, v in panels.items()}
 
@@ -171,8 +178,6 @@ def _collect_panels(panels: dict, batch: dict, preds: dict, num_panels: int) -> 
 
 def load_checkpoint(workdir: str, checkpoint: str | int | None = None, mesh=None):
     """Restore a run for inference -> (config, model, variables, step). Checks before it builds."""
-    from tofjax import train
-
     if not os.path.isdir(workdir):
         raise checkpointing.CheckpointError(f"{workdir}: no such workdir")
     if not os.path.isdir(checkpointing.checkpoint_dir(workdir)):
@@ -181,8 +186,8 @@ def load_checkpoint(workdir: str, checkpoint: str | int | None = None, mesh=None
     step = checkpointing.resolve_step(manager, checkpoint)
     config = ml_collections.ConfigDict(checkpointing.read_config(manager, step))
     mesh = mesh or parallel.make_mesh()
-    model = train.build_model(config)
-    target = train.abstract_train_state(config, model, 1, mesh)
+    model = build_model(config)
+    target = abstract_train_state(config, model, 1, mesh)
     try:
         state, step = checkpointing.restore(manager, step, target)
     except checkpointing.UnreadableCheckpointError as e:
@@ -233,6 +238,9 @@ def evaluate_workdir(workdir: str, *, split: str = "test", protocols: Sequence[s
             continue
         results, panels = evaluator.run(variables, split=split, protocol=protocol, methods=methods,
                                         max_batches=max_batches, num_panels=num_panels, progress=progress)
+        if not parallel.is_primary():  # the report is process 0's
+            summary[protocol] = {"results": results, "paths": {}}
+            continue
         where = os.path.join(out_dir, f"{split}_{protocol}")
         meta = {"workdir": os.path.abspath(workdir), "step": step, "split": split, "protocol": protocol,
                 "data_root": config.data.root, "config_name": config.get("name", "")}

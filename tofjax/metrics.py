@@ -106,6 +106,19 @@ class MetricAccumulator:
             self.range_sums += np.asarray(range_sums, np.float64)
             self.range_counts += np.asarray(range_counts, np.float64)
 
+    def merge_across_processes(self) -> None:
+        """Replace this process's sums by the sums over every process (each scored its own
+        samples); a no-op in one process. Every process must call it."""
+        from tofjax.parallel import sum_over_processes
+
+        flat = np.concatenate([[self.sums[n] for n in METRIC_NAMES], [self.num_samples],
+                               self.range_sums, self.range_counts])
+        total = sum_over_processes(flat)
+        k = len(METRIC_NAMES)
+        self.sums = {n: float(v) for n, v in zip(METRIC_NAMES, total[:k])}
+        self.num_samples = int(round(total[k]))
+        self.range_sums, self.range_counts = total[k + 1:k + 1 + self.nbins], total[k + 1 + self.nbins:]
+
     def result(self) -> dict:
         """{"metrics": {name: value in internal units}, "num_samples", "rel_by_range": [...]}."""
         if self.num_samples == 0:  # nothing scored: NaN, never a perfect 0 that wins "best"

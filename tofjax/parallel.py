@@ -12,6 +12,8 @@ global array from the process-local parts; the mesh spans all processes' devices
 
 from __future__ import annotations
 
+import itertools
+
 import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec as P
@@ -54,7 +56,13 @@ def barrier(name: str, timeout_s: float = 1800.0) -> None:
         return
     from orbax.checkpoint import multihost
 
-    multihost.get_barrier_sync_fn()(key=f"tofjax/{name}", timeout_ms=int(timeout_s * 1000))
+    # A barrier id may be used once; every process passes the same barriers in the same order,
+    # so a running number keeps the ids unique and equal across processes.
+    number = next(_BARRIER_NUMBERS)
+    multihost.get_barrier_sync_fn()(key=f"tofjax/{number}/{name}", timeout_ms=int(timeout_s * 1000))
+
+
+_BARRIER_NUMBERS = itertools.count()
 
 
 def is_primary() -> bool:
@@ -113,6 +121,32 @@ def fetch(tree):
             return np.asarray(x.addressable_data(0))
         return np.asarray(x)
     return jax.tree.map(one, tree)
+
+
+def local_rows(x: jax.Array) -> np.ndarray:
+    """This process's rows of an array split over the mesh along axis 0 (its own samples, in
+    the order `shard_batch` placed them); the whole array in one process."""
+    if x.is_fully_addressable:
+        return np.asarray(x)
+    shards = {s.index[0].start or 0: s.data for s in x.addressable_shards}
+    return np.concatenate([np.asarray(shards[k]) for k in sorted(shards)])
+
+
+def sum_over_processes(values: np.ndarray) -> np.ndarray:
+    """Element-wise sum of a float64 vector over all processes, exact to ~1e-14 relative.
+
+    The collective runs in float32 (JAX's default), so each value travels as a float32 pair
+    (hi, lo = x - hi) and the pairs are added on the host in float64.
+    """
+    values = np.asarray(values, np.float64)
+    if jax.process_count() == 1:
+        return values
+    from jax.experimental import multihost_utils
+
+    hi = values.astype(np.float32)
+    lo = (values - hi).astype(np.float32)
+    gathered = np.asarray(multihost_utils.process_allgather(np.stack([hi, lo])), np.float64)  # (P, 2, n)
+    return gathered.sum(axis=(0, 1))
 
 
 def pad_batch(batch: dict, multiple: int, size: int = 0) -> tuple[dict, np.ndarray]:

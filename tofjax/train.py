@@ -1,4 +1,4 @@
-"""Training: TrainState, jitted data-parallel train/eval steps and the loop (flax imagenet style).
+"""Training: the jitted data-parallel train step and the loop (flax imagenet style).
 
 `train_and_evaluate(config, workdir)` is the whole run: build model and loader, restore the latest
 checkpoint in WORKDIR if any (exactly: weights, optimiser, step and data position), train with
@@ -7,119 +7,31 @@ progress bar + JSONL/TensorBoard logs, validate, checkpoint, repeat.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import logging
 import os
 import sys
-from typing import Any, Callable
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
-from flax.training import train_state
 
-from tofjax import checkpointing, losses, metrics, parallel
+from tofjax import checkpointing, losses, parallel
+from tofjax.builders import (  # noqa: F401  (re-exported: train.build_model etc. as before)
+    TrainState, abstract_train_state, build_model, create_train_state, data_source_kwargs,
+    default_loader_fn, dummy_batch, learning_rate_fn, make_optimizer, model_config_from,
+    num_train_samples, resolve_steps_per_epoch, train_state_from_variables)
+from tofjax.evaluate import eval_step  # noqa: F401  (re-exported)
 from tofjax.logging_utils import compiling
 
 log = logging.getLogger("tofjax.train")
 
 
-class TrainState(train_state.TrainState):
-    """flax TrainState plus the BatchNorm running statistics (a separate, non-trained collection)."""
-
-    batch_stats: Any = None
-
-
 class NonFiniteError(FloatingPointError):
     """Raised with on_nonfinite="stop" when a step's loss or gradient is NaN/inf."""
-
-
-def model_config_from(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-    """tofjax.models.toformer.model_config() with config.model's fields applied (unknown = error)."""
-    from tofjax.models.toformer import model_config
-
-    mcfg = model_config()
-    for key, value in config.model.items():
-        if key not in mcfg:
-            raise ValueError(f"config.model.{key}: not a field of tofjax.models.toformer.model_config()")
-        mcfg[key] = value
-    return mcfg
-
-
-def build_model(config: ml_collections.ConfigDict):
-    from tofjax.models.toformer import ToFormer
-
-    return ToFormer(model_config_from(config))
-
-
-def dummy_batch(config: ml_collections.ConfigDict, batch_size: int = 1) -> dict[str, np.ndarray]:
-    """A well-formed batch of the configured shapes (CONTRACTS.md), for init and shape checks."""
-    from tofjax.models.toformer import example_batch
-
-    return example_batch(batch_size, config.data.height, config.data.width, config.data.num_points)
-
-
-def learning_rate_fn(config: ml_collections.ConfigDict, steps_per_epoch: int) -> Callable:
-    """lr(step) for the 0-based optimiser step: warm-up over `warmup_epochs`, then x decay_factor
-    after each of `decay_epochs` (1-based paper epochs: "x0.5 at 28" acts from epoch 29 on).
-
-    optim.schedule "reference" (the default; what the paper trained with, main.py + MultiStepLR
-    of the torch reference): with S warm-up steps, step s < S uses lr * (s + 1) / (S + 1); after
-    warm-up the rate stays at the last warm-up value lr * S / (S + 1) (MultiStepLR scales the
-    rate it finds), halved at each decay epoch. "linear_warmup": lr * (s + 1) / S up to the full
-    lr, then the same decays of lr.
-    """
-    o = config.optim
-    style = o.get("schedule", "reference")
-    if style not in ("reference", "linear_warmup"):
-        raise ValueError(f"config.optim.schedule={style!r}: use 'reference' or 'linear_warmup'")
-    warmup = max(int(round(o.warmup_epochs * steps_per_epoch)), 1)
-    ramp_end = warmup + 1 if style == "reference" else warmup
-    # numpy, not jnp: this closure outlives any trace it is first built in (eval_shape).
-    boundaries = np.asarray([int(e) * steps_per_epoch for e in o.decay_epochs] or [2**31 - 1])
-
-    def schedule(step):
-        s = jnp.asarray(step, jnp.float32)
-        ramp = jnp.minimum(s + 1.0, float(warmup)) / ramp_end  # step 0 already moves
-        passed = jnp.sum(s >= boundaries).astype(jnp.float32)
-        return o.learning_rate * ramp * o.decay_factor**passed
-
-    return schedule
-
-
-def create_train_state(rng: jax.Array, config: ml_collections.ConfigDict, model,
-                       steps_per_epoch: int) -> TrainState:
-    """Initialise model variables (jitted, on a dummy batch of the config's shapes) and AdamW."""
-    init = jax.jit(functools.partial(model.init, train=False))
-    variables = init({"params": rng}, dummy_batch(config, 1))
-    return train_state_from_variables(variables, config, model, steps_per_epoch)
-
-
-def make_optimizer(config: ml_collections.ConfigDict, steps_per_epoch: int) -> optax.GradientTransformation:
-    """AdamW as torch.optim.AdamW: decoupled decay lr * wd * p on every parameter (BN and
-    biases included), on the schedule of `learning_rate_fn`."""
-    o = config.optim
-    return optax.adamw(learning_rate=learning_rate_fn(config, steps_per_epoch), b1=o.b1, b2=o.b2,
-                       eps=o.eps, weight_decay=o.weight_decay)
-
-
-def train_state_from_variables(variables: dict, config, model, steps_per_epoch: int) -> TrainState:
-    """A fresh TrainState (step 0, new optimiser state) around given variables, e.g. converted
-    reference weights."""
-    return TrainState.create(apply_fn=model.apply, params=variables["params"],
-                             tx=make_optimizer(config, steps_per_epoch),
-                             batch_stats=variables.get("batch_stats", {}))
-
-
-def abstract_train_state(config, model, steps_per_epoch: int, mesh) -> TrainState:
-    """The TrainState's shapes/dtypes (replicated on `mesh`) without compiling the model init."""
-    shapes = jax.eval_shape(lambda k: create_train_state(k, config, model, steps_per_epoch),
-                            jax.random.PRNGKey(0))
-    rep = parallel.replicated(mesh)
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep), shapes)
 
 
 def compute_gradients(params, batch_stats, batch: dict, scale_weights: jax.Array,
@@ -177,45 +89,6 @@ def _schedule_count(opt_state) -> jax.Array:
     states = [s for s in jax.tree.leaves(opt_state, is_leaf=lambda x: isinstance(x, optax.ScaleByScheduleState))
               if isinstance(s, optax.ScaleByScheduleState)]
     return states[0].count if states else jnp.zeros((), jnp.int32)
-
-
-def eval_step(variables: dict, batch: dict, *, model, max_depth: float) -> dict:
-    """Inference + metrics. Returns pred (B,H,W,1), per-sample metrics {name: (B,)} and the
-    REL-by-range sums/counts (nbins,) of this batch."""
-    pred = model.apply(variables, batch, train=False)["pred"]
-    per = metrics.per_sample_metrics(pred, batch["gt"], max_depth)
-    sums, counts = metrics.rel_by_range(pred, batch["gt"], max_depth)
-    return {"pred": pred, "per_sample": per, "range_sums": sums, "range_counts": counts}
-
-
-def default_loader_fn() -> Callable:
-    from tofjax.data.pipeline import make_loader
-
-    return make_loader
-
-
-def data_source_kwargs(config) -> dict:
-    """What the loader needs besides the split to find and check the records (format, size)."""
-    d = config.data
-    return {"data_format": d.format, "image_size": (d.height, d.width), "nyu_samples": d.nyu_samples}
-
-
-def num_train_samples(config) -> int:
-    """Size of the training split, from the data package (needed for epoch-based schedules)."""
-    from tofjax.data.pipeline import num_samples
-
-    return num_samples(config.data.root, config.data.train_split, input_mode=config.data.input_mode,
-                       seed=config.seed, **data_source_kwargs(config))
-
-
-def resolve_steps_per_epoch(config) -> int:
-    if config.steps_per_epoch > 0:
-        return int(config.steps_per_epoch)
-    n = num_train_samples(config)
-    if n < config.batch_size:
-        raise ValueError(f"{config.data.root}/{config.data.train_split}: {n} samples, fewer than "
-                         f"config.batch_size={config.batch_size}")
-    return n // config.batch_size
 
 
 def validate_config(config) -> None:

@@ -133,7 +133,7 @@ def test_fit_crop_and_pad_to_multiples_of_16():
 
 
 def test_loader_at_any_size_with_fit(tmp_path):
-    from tofjax.data import make_data
+    from tofjax.commands import make_data
     from tofjax.data.laser_tof import DataError
 
     root = str(tmp_path / "odd")

@@ -1,7 +1,7 @@
 import numpy as np
 
 from tofjax.groundtruth import read_depth_png, write_ply
-from tofjax.groundtruth.cli import main
+from tofjax.commands.gt import main
 
 
 def _wall_map(z=3.0, n=200):

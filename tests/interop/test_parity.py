@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import REFERENCE_IO, REFERENCE_STATE_DICT
-from tofjax.interop import parity
+from tofjax.commands import parity
 from tofjax.interop.torch_convert import load_reference_variables
 from tofjax.models.toformer import model_config
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from tests.conftest import FIXTURES, REFERENCE_IO, REFERENCE_STATE_DICT
-from tofjax.interop import parity, train_parity
+from tofjax.commands import parity
+from tofjax.interop import train_parity
 
 TRAIN_STEP = FIXTURES / "ref_b1_128x160_seed0_train_step.npz"
 

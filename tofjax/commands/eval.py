@@ -7,12 +7,17 @@ REL-by-range plot go to W/eval/step_<k>/<split>_<protocol>/ (or --out).
 Images may have any size that is a multiple of 16 (not only the training size); --fit crop or
 --fit pad brings other sizes to one. With --protocol all, protocols whose inputs the data lacks
 (a ToF-only folder has no sparse_visual/ maps) are skipped, and said so.
+
+Several processes: the same command in each with `--coordinator_address HOST:PORT
+--num_processes P --process_id I` (see docs/SCALING.md); each scores its part of every batch,
+the metrics are summed over processes, and process 0 writes the report.
 """
 
 from __future__ import annotations
 
 import sys
 
+from tofjax.commands import distributed
 from tofjax.commands.common import UsageError, one_line_errors, parse, require
 
 
@@ -36,13 +41,15 @@ def _define(fv):
     flags.DEFINE_integer("num_panels", 4, "PNG panels for the first samples", flag_values=fv)
     flags.DEFINE_string("out", None, "report folder (default under the workdir)", flag_values=fv)
     flags.DEFINE_bool("progress", True, "show a progress bar", flag_values=fv)
+    distributed.define_flags(fv)
 
 
 @one_line_errors("tofjax eval")
 def main(argv: list[str]) -> int:
     fv = parse("tofjax eval", argv, _define, doc=__doc__)
     require(fv, "workdir")
-    from tofjax import evaluate, report
+    distributed.initialize(fv)
+    from tofjax import evaluate, parallel, report
 
     protocols = list(evaluate.PROTOCOLS) if fv.protocol == "all" else [p.strip() for p in fv.protocol.split(",")]
     for p in protocols:
@@ -53,6 +60,8 @@ def main(argv: list[str]) -> int:
         fv.workdir, split=fv.split, protocols=protocols, checkpoint=fv.checkpoint, data_root=fv.data_root,
         methods=("model",) + extra, max_batches=fv.max_batches, num_panels=fv.num_panels,
         out_dir=fv.out, progress=fv.progress, fit=fv.fit, skip_missing=fv.protocol == "all")
+    if not parallel.is_primary():
+        return 0
     skipped = {p: item["skipped"] for p, item in summary.items() if "skipped" in item}
     if skipped:
         reasons = sorted(set(skipped.values()))

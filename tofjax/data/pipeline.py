@@ -155,7 +155,7 @@ class ProcessRecord:
 
     def __init__(self, source, *, num_points: int, seed: int, train: bool, visual_keep_fraction: float,
                  augment_cfg: AugmentConfig | None, local_batch: int = 1, process_index: int = 0,
-                 process_count: int = 1):
+                 process_count: int = 1, num_real: int | None = None):
         self.source, self.num_points, self.seed, self.train = source, num_points, int(seed), train
         if not 0.0 <= float(visual_keep_fraction) <= 1.0:
             raise DataError(f"visual_keep_fraction: must be in [0, 1], got {visual_keep_fraction}")
@@ -164,6 +164,10 @@ class ProcessRecord:
         self.n = len(source)
         self.local_batch, self.process_index, self.process_count = (
             int(local_batch), int(process_index), int(process_count))
+        # Global samples from num_real on only pad the last global batch of a multi-process
+        # evaluation (every process must run as many batches): their GT is zero, so they have no
+        # valid pixel and drop out of every metric.
+        self.num_real = None if num_real is None else int(num_real)
         self._perm = (None, None)
 
     def global_index(self, index: int) -> int:
@@ -196,6 +200,8 @@ class ProcessRecord:
         gt, K = rec["gt"], rec["K"]
         if self.train:
             rgb, sparse, gt, K = augment(rgb, sparse, gt, K, rng, self.augment_cfg)
+        if self.num_real is not None and self.global_index(index) >= self.num_real:
+            gt = np.zeros_like(gt)
         return assemble_sample(rgb, sparse, gt, K, self.num_points, rng)
 
 
@@ -222,21 +228,23 @@ def make_dataset(source, *, batch_size: int, num_points: int = 2000, seed: int =
         raise DataError("dataset: the split has no records")
     index, count = _shard(shard_index, shard_count)
     drop = train if drop_remainder is None else drop_remainder
-    fn = ProcessRecord(source, num_points=num_points, seed=seed, train=train,
-                       visual_keep_fraction=visual_keep_fraction, augment_cfg=augment_cfg,
-                       local_batch=batch_size, process_index=index, process_count=count)
     global_batch = batch_size * count
+    num_real = None
     if num_epochs is None:
         ds = grain.MapDataset.range(len(source)).repeat(None)
     else:
         total = len(source) * int(num_epochs)
         full, rest = divmod(total, global_batch)
-        # This process's share of the last, short global batch (kept unless dropping remainders).
-        tail = 0 if drop else min(max(rest - index * batch_size, 0), batch_size)
-        ds = grain.MapDataset.range(full * batch_size + tail)
-        if count > 1 and not drop and rest:
-            raise DataError(f"dataset: {total} samples do not fill the last global batch of "
-                            f"{global_batch} on {count} processes (pad the split or drop the remainder)")
+        if drop or not rest:
+            ds = grain.MapDataset.range(full * batch_size)
+        elif count == 1:  # the last, short batch as it is
+            ds = grain.MapDataset.range(full * batch_size + rest)
+        else:  # every process runs the last global batch, filled with padding samples
+            ds = grain.MapDataset.range((full + 1) * batch_size)
+            num_real = total
+    fn = ProcessRecord(source, num_points=num_points, seed=seed, train=train,
+                       visual_keep_fraction=visual_keep_fraction, augment_cfg=augment_cfg,
+                       local_batch=batch_size, process_index=index, process_count=count, num_real=num_real)
     ds = ds.map_with_index(fn)
     if start_batch:
         ds = ds[int(start_batch) * batch_size:]

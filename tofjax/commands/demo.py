@@ -62,7 +62,7 @@ def main(argv: list[str]) -> int:
     import logging
 
     from tofjax import evaluate, report, train
-    from tofjax.data import make_data
+    from tofjax.commands import make_data
 
     logging.basicConfig(level=logging.WARNING)
     config = fv.config
