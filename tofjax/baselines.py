@@ -10,6 +10,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from tofjax.errors import ConfigError
+
 BASELINES = ("nearest", "idw")
 
 
@@ -53,6 +55,6 @@ def run_baseline(name: str, sparse_depth: np.ndarray) -> np.ndarray:
     """Apply baseline `name` to a batch: sparse_depth (B,H,W,1) metres -> dense (B,H,W,1)."""
     fn = {"nearest": nearest_fill, "idw": idw_fill}.get(name)
     if fn is None:
-        raise ValueError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}")
+        raise ConfigError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}")
     sparse_depth = np.asarray(sparse_depth)
     return np.stack([fn(s[..., 0]) for s in sparse_depth])[..., None]

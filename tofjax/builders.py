@@ -14,6 +14,7 @@ import numpy as np
 import optax
 from flax.training import train_state
 
+from tofjax.errors import ConfigError, DataError
 from tofjax import parallel
 
 
@@ -30,7 +31,7 @@ def model_config_from(config: ml_collections.ConfigDict) -> ml_collections.Confi
     mcfg = model_config()
     for key, value in config.model.items():
         if key not in mcfg:
-            raise ValueError(f"config.model.{key}: not a field of tofjax.models.toformer.model_config()")
+            raise ConfigError(f"config.model.{key}: not a field of tofjax.models.toformer.model_config()")
         mcfg[key] = value
     return mcfg
 
@@ -61,7 +62,7 @@ def learning_rate_fn(config: ml_collections.ConfigDict, steps_per_epoch: int) ->
     o = config.optim
     style = o.get("schedule", "reference")
     if style not in ("reference", "linear_warmup"):
-        raise ValueError(f"config.optim.schedule={style!r}: use 'reference' or 'linear_warmup'")
+        raise ConfigError(f"config.optim.schedule={style!r}: use 'reference' or 'linear_warmup'")
     warmup = max(int(round(o.warmup_epochs * steps_per_epoch)), 1)
     ramp_end = warmup + 1 if style == "reference" else warmup
     # numpy, not jnp: this closure outlives any trace it is first built in (eval_shape).
@@ -117,15 +118,18 @@ def default_loader_fn() -> Callable:
 def data_source_kwargs(config) -> dict:
     """What the loader needs besides the split to find and check the records (format, size)."""
     d = config.data
-    return {"data_format": d.format, "image_size": (d.height, d.width), "nyu_samples": d.nyu_samples}
+    return {"data_format": d.format, "image_size": (d.height, d.width), "nyu_samples": d.nyu_samples,
+            # (checkpoints written before data.max_depth existed clipped at the model's range)
+            "max_depth": float(d.get("max_depth", config.model.max_depth))}
 
 
 def num_train_samples(config) -> int:
     """Size of the training split, from the data package (needed for epoch-based schedules)."""
     from tofjax.data.pipeline import num_samples
 
+    source = {k: v for k, v in data_source_kwargs(config).items() if k != "max_depth"}  # a loader setting
     return num_samples(config.data.root, config.data.train_split, input_mode=config.data.input_mode,
-                       seed=config.seed, **data_source_kwargs(config))
+                       seed=config.seed, **source)
 
 
 def resolve_steps_per_epoch(config) -> int:
@@ -133,6 +137,6 @@ def resolve_steps_per_epoch(config) -> int:
         return int(config.steps_per_epoch)
     n = num_train_samples(config)
     if n < config.batch_size:
-        raise ValueError(f"{config.data.root}/{config.data.train_split}: {n} samples, fewer than "
+        raise DataError(f"{config.data.root}/{config.data.train_split}: {n} samples, fewer than "
                          f"config.batch_size={config.batch_size}")
     return n // config.batch_size

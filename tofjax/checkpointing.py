@@ -19,6 +19,8 @@ import ml_collections
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as cm
 
+from tofjax.errors import CheckpointError, UnreadableCheckpointError  # noqa: F401  (re-exported)
+
 ITEMS = ("state", "dataset", "config")
 # Config sections that fix the shapes or meaning of the saved arrays; a checkpoint written under
 # other values cannot be resumed or evaluated with this config.
@@ -35,16 +37,13 @@ RESUME_FREE = frozenset({"name", "log_every_steps", "checkpoint_every_steps", "k
                          "model.knn_block_size"})
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be used; the message is one line naming the path."""
-
-
-class UnreadableCheckpointError(CheckpointError):
-    """The files of a checkpoint step are missing or garbled (as opposed to another config's)."""
-
 
 def checkpoint_dir(workdir: str) -> str:
     return os.path.join(os.path.abspath(workdir), "checkpoints")
+
+
+def _rmse(metrics: dict) -> float:
+    return metrics["rmse"]
 
 
 def make_manager(workdir: str, keep: int = 3, keep_best: int = 1, read_only: bool = False,
@@ -56,14 +55,21 @@ def make_manager(workdir: str, keep: int = 3, keep_best: int = 1, read_only: boo
     policy = cm.AnyPreservationPolicy([
         cm.LatestN(n=max(int(keep), 1)),
         # BestN sorts ascending and keeps the tail; reverse=True puts the lowest RMSE at the tail.
-        cm.BestN(get_metric_fn=lambda m: m["rmse"], reverse=True, n=int(keep_best),
+        cm.BestN(get_metric_fn=_rmse, reverse=True, n=int(keep_best),
                  keep_checkpoints_without_metrics=False),
     ])
+    # Which steps stay: the preservation policy alone. What "best" means: best_fn / best_mode,
+    # which also make orbax write each step's metrics beside it (manager.best_step() reads them).
+    # Several processes: orbax's barriers through the coordination service. Its default barrier
+    # is a device collective, which a background commit may issue while the next train step's
+    # collectives run; gloo then pairs them differently in each process and both wait forever
+    # (seen at the step after a save). Naming every process as active selects the service's.
+    multiprocessing = ocp.options.MultiprocessingOptions(
+        active_processes=set(range(jax.process_count())) if jax.process_count() > 1 else None)
     options = ocp.CheckpointManagerOptions(
-        preservation_policy=policy, create=not read_only,
-        # best_fn makes orbax write the metrics next to each step (read back by resolve_step).
-        best_fn=lambda m: m["rmse"], best_mode="min", keep_checkpoints_without_metrics=True, read_only=read_only,
-        enable_async_checkpointing=asynchronous, cleanup_tmp_directories=not read_only)
+        preservation_policy=policy, best_fn=_rmse, best_mode="min", create=not read_only,
+        read_only=read_only, enable_async_checkpointing=asynchronous, cleanup_tmp_directories=not read_only,
+        multiprocessing_options=multiprocessing)
     handlers = {
         "state": ocp.StandardCheckpointHandler(),
         "dataset": grain.checkpoint.CheckpointHandler(),
@@ -178,8 +184,8 @@ def resolve_step(manager: ocp.CheckpointManager, which: str | int | None) -> int
     if which in (None, "", "latest"):
         return steps[-1]
     if which == "best":  # lowest validation RMSE among the checkpoints saved with metrics
-        scored = [(m["rmse"], s) for s in steps if (m := manager.metrics(s)) and "rmse" in m]
-        return min(scored)[1] if scored else steps[-1]
+        best = manager.best_step()
+        return steps[-1] if best is None else int(best)
     try:
         step = int(which)
     except ValueError:
@@ -196,11 +202,33 @@ def read_config(manager: ocp.CheckpointManager, step: int) -> dict:
         restored = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
     except Exception as e:  # orbax raises a variety of types for missing or garbled files
         raise UnreadableCheckpointError(f"{where}: cannot read the saved config ({type(e).__name__}: "
-                              f"{str(e).splitlines()[0] if str(e) else ''})") from None
+                              f"{str(e).splitlines()[0] if str(e) else ''})") from e
     saved = dict(restored["config"])
     if isinstance(saved.get("model"), dict):
         saved["model"] = upgrade_legacy_model_section(saved["model"])
     return saved
+
+
+def restore_variables(workdir: str, step: int, target: dict) -> dict:
+    """Only the model's variables of a step, {"params", "batch_stats"}, into the shapes and
+    shardings of `target`: inference never reads the optimiser state (twice the parameters'
+    size for AdamW)."""
+    where = os.path.join(checkpoint_dir(workdir), str(step))
+    manager = ocp.CheckpointManager(
+        checkpoint_dir(workdir), options=ocp.CheckpointManagerOptions(read_only=True, create=False),
+        item_names=("state",), item_handlers={"state": ocp.PyTreeCheckpointHandler()})
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+    try:
+        restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+            item=abstract, restore_args=ocp.checkpoint_utils.construct_restore_args(abstract),
+            partial_restore=True)))
+    except Exception as e:  # orbax raises a variety of types for missing or garbled files
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise UnreadableCheckpointError(f"{where}: corrupt or incompatible checkpoint "
+                                        f"({type(e).__name__}: {msg[:200]})") from e
+    finally:
+        manager.close()
+    return dict(restored["state"])
 
 
 def has_data_position(step_dir: str) -> bool:
@@ -238,5 +266,5 @@ def restore(manager: ocp.CheckpointManager, step: int | None, target_state: Any,
     except Exception as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
         raise UnreadableCheckpointError(f"{where}: corrupt or incompatible checkpoint "
-                              f"({type(e).__name__}: {msg[:200]})") from None
+                              f"({type(e).__name__}: {msg[:200]})") from e
     return restored["state"], int(step)

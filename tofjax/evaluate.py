@@ -17,6 +17,7 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
+from tofjax.errors import ConfigError
 from tofjax import baselines, checkpointing, metrics, parallel
 from tofjax.builders import abstract_train_state, build_model, data_source_kwargs, default_loader_fn
 from tofjax.logging_utils import compiling
@@ -54,7 +55,7 @@ def make_eval_loader(config, split: str, protocol: str, loader_fn: Callable | No
     {"image_size": None, "fit": "crop"} to take records of any size (see `any_size_source`).
     """
     if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r}; known: {', '.join(PROTOCOLS)}")
+        raise ConfigError(f"unknown protocol {protocol!r}; known: {', '.join(PROTOCOLS)}")
     input_mode, keep = PROTOCOLS[protocol]
     loader_fn = loader_fn or default_loader_fn()
     batch_size = parallel.local_batch_size(batch_size or config.eval_batch_size)  # this process's part
@@ -122,7 +123,7 @@ class Evaluator:
             progress: bool = True, loader=None) -> tuple[dict, dict]:
         for m in methods:
             if m != "model" and m not in baselines.BASELINES:
-                raise ValueError(f"unknown method {m!r}; known: model, {', '.join(baselines.BASELINES)}")
+                raise ConfigError(f"unknown method {m!r}; known: model, {', '.join(baselines.BASELINES)}")
         if "model" in methods and (self.model is None or variables is None):
             raise ValueError("method 'model' needs a model and its variables")
         loader = loader if loader is not None else make_eval_loader(self.config, split, protocol, self.loader_fn,
@@ -187,17 +188,19 @@ def load_checkpoint(workdir: str, checkpoint: str | int | None = None, mesh=None
     config = ml_collections.ConfigDict(checkpointing.read_config(manager, step))
     mesh = mesh or parallel.make_mesh()
     model = build_model(config)
-    target = abstract_train_state(config, model, 1, mesh)
+    state = abstract_train_state(config, model, 1, mesh)
+    steps = list(manager.all_steps())
+    manager.close()
     try:
-        state, step = checkpointing.restore(manager, step, target)
+        variables = checkpointing.restore_variables(
+            workdir, step, {"params": state.params, "batch_stats": state.batch_stats})
     except checkpointing.UnreadableCheckpointError as e:
-        others = sorted(s for s in manager.all_steps() if s != step)
+        others = sorted(s for s in steps if s != step)
         if not others:
             raise
         raise checkpointing.UnreadableCheckpointError(
-            f"{e}; other checkpoints: steps {others} (choose one with --checkpoint STEP)") from None
-    manager.close()
-    return config, model, {"params": state.params, "batch_stats": state.batch_stats}, step
+            f"{e}; other checkpoints: steps {others} (choose one with --checkpoint STEP)") from e
+    return config, model, variables, step
 
 
 def evaluate_workdir(workdir: str, *, split: str = "test", protocols: Sequence[str] = ("tof",),

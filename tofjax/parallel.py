@@ -18,6 +18,8 @@ import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec as P
 
+from tofjax.errors import ConfigError, UsageError
+
 
 def initialize(coordinator_address: str | None = None, num_processes: int | None = None,
                process_id: int | None = None) -> None:
@@ -28,7 +30,7 @@ def initialize(coordinator_address: str | None = None, num_processes: int | None
     """
     given = [v is not None for v in (coordinator_address, num_processes, process_id)]
     if any(given) and not all(given):
-        raise ValueError("--coordinator_address, --num_processes and --process_id go together")
+        raise UsageError("--coordinator_address, --num_processes and --process_id go together")
     if not any(given) and not _cluster_detected():
         return
     if jax.config.jax_platforms in (None, "", "cpu") or str(jax.config.jax_platforms).startswith("cpu"):
@@ -74,7 +76,7 @@ def local_batch_size(global_batch: int) -> int:
     """This process's share of a global batch (every process loads the same number)."""
     p = jax.process_count()
     if global_batch % p:
-        raise ValueError(f"config.batch_size={global_batch} is not divisible by the {p} processes")
+        raise ConfigError(f"config.batch_size={global_batch} is not divisible by the {p} processes")
     return global_batch // p
 
 
@@ -109,7 +111,7 @@ def shard_batch(batch: dict, mesh) -> dict:
     n = len(mesh.local_devices)
     b = len(next(iter(batch.values())))
     if b % n:
-        raise ValueError(f"batch of {b} samples cannot be split over {n} devices")
+        raise ConfigError(f"batch of {b} samples cannot be split over {n} devices")
     sharding = batch_sharding(mesh)
     return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in batch.items()}
 

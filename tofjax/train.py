@@ -24,14 +24,12 @@ from tofjax.builders import (  # noqa: F401  (re-exported: train.build_model etc
     TrainState, abstract_train_state, build_model, create_train_state, data_source_kwargs,
     default_loader_fn, dummy_batch, learning_rate_fn, make_optimizer, model_config_from,
     num_train_samples, resolve_steps_per_epoch, train_state_from_variables)
+from tofjax.errors import ConfigError, NonFiniteError  # noqa: F401  (re-exported)
 from tofjax.evaluate import eval_step  # noqa: F401  (re-exported)
 from tofjax.logging_utils import compiling
 
 log = logging.getLogger("tofjax.train")
 
-
-class NonFiniteError(FloatingPointError):
-    """Raised with on_nonfinite="stop" when a step's loss or gradient is NaN/inf."""
 
 
 def compute_gradients(params, batch_stats, batch: dict, scale_weights: jax.Array,
@@ -95,10 +93,13 @@ def validate_config(config) -> None:
     """One-line errors for values that would otherwise fail deep inside a jitted step."""
     n = jax.device_count()
     if config.batch_size % n:
-        raise ValueError(f"config.batch_size={config.batch_size} is not divisible by the {n} devices")
+        raise ConfigError(f"config.batch_size={config.batch_size} is not divisible by the {n} devices")
     parallel.local_batch_size(config.batch_size)  # and by the processes
     if config.on_nonfinite not in ("skip", "stop"):
-        raise ValueError(f"config.on_nonfinite={config.on_nonfinite!r}: use 'skip' or 'stop'")
+        raise ConfigError(f"config.on_nonfinite={config.on_nonfinite!r}: use 'skip' or 'stop'")
+    if config.data.get("max_depth", config.model.max_depth) != config.model.max_depth:
+        log.warning("config.data.max_depth=%s differs from config.model.max_depth=%s",
+                    config.data.max_depth, config.model.max_depth)
     if config.model.max_depth != config.loss.max_depth:
         log.warning("config.model.max_depth=%s differs from config.loss.max_depth=%s",
                     config.model.max_depth, config.loss.max_depth)
@@ -147,7 +148,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
                          input_mode=config.data.input_mode,
                          visual_keep_fraction=config.data.visual_keep_fraction, num_epochs=None,
                          worker_count=config.data.worker_count, drop_remainder=True,
-                         **data_source_kwargs(config), **extra)
+                         augment=config.data.augment.to_dict(), **data_source_kwargs(config), **extra)
 
     key = jax.random.PRNGKey(config.seed)
     init_key, dropout_base = jax.random.split(key)
@@ -310,6 +311,6 @@ def _protocol_of(config) -> str:
     keep = float(config.data.visual_keep_fraction)
     protocols = {1.0: "tof_visual", 0.5: "slam50", 0.2: "slam20", 0.0: "slam0"}
     if keep not in protocols:
-        raise ValueError(f"config.data.visual_keep_fraction={keep}: validation needs one of the "
+        raise ConfigError(f"config.data.visual_keep_fraction={keep}: validation needs one of the "
                          f"protocol fractions {sorted(protocols)}")
     return protocols[keep]

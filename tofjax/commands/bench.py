@@ -18,9 +18,9 @@ import os
 import time
 
 from tofjax.commands.common import UsageError, one_line_errors, parse
+from tofjax.configs import CONFIG_DIR
 
-DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                              "experiments", "configs", "laser_tof.py")
+DEFAULT_CONFIG = os.path.join(CONFIG_DIR, "laser_tof.py")
 
 
 def _define(fv):
@@ -89,7 +89,11 @@ def main(argv: list[str]) -> int:
     import jax
 
     from tofjax import train
-    from tofjax.models.toformer import PAPER_GFLOPS_480x640, PAPER_PARAMETERS, ablation_row_of
+    from tofjax.models.toformer import (
+        PAPER_PARAMETERS,
+        PAPER_GFLOPS_480x640,
+        ablation_row_of,
+    )
 
     config = fv.config
     model = train.build_model(config)

@@ -19,13 +19,8 @@ from typing import Callable, Sequence
 from absl import flags
 from ml_collections import config_flags
 
+from tofjax.errors import CheckFailed, TofjaxError, UsageError  # noqa: F401  (re-exported)
 
-class UsageError(Exception):
-    """A mistake in the command line or its files; printed as one line, exit status 2."""
-
-
-class CheckFailed(Exception):
-    """A check that ran and failed (e.g. a parity tolerance); printed as one line, exit status 1."""
 
 
 class _Finished(Exception):
@@ -57,7 +52,14 @@ def parse(prog: str, argv: list[str], define: Callable[[flags.FlagValues], None]
     config_path = _config_path(argv) if with_config else None
     if with_config:
         if config_path is not None and not os.path.isfile(config_path):
-            raise UsageError(f"--config {config_path}: no such file")
+            from tofjax import configs
+
+            found = configs.packaged(config_path)
+            if found is None:
+                raise UsageError(f"--config {config_path}: no such file (configs shipped with tofjax: "
+                                 f"{', '.join(configs.names())})")
+            argv = _with_config_path(argv, found)
+            config_path = found
         if config_path is None and config_required and not wants_help:
             raise UsageError("--config is required (e.g. --config experiments/configs/laser_tof.py); "
                              f"`{prog} --help` lists the flags")
@@ -169,6 +171,21 @@ def require(fv: flags.FlagValues, *names: str) -> None:
             raise UsageError(f"--{n} is required")
 
 
+def _with_config_path(argv: list[str], path: str) -> list[str]:
+    """argv with the --config file replaced by `path` (a `:arg` suffix kept)."""
+    out = list(argv)
+    for i, a in enumerate(out):
+        if a == "--config" and i + 1 < len(out):
+            suffix = out[i + 1].partition(":")[1:]
+            out[i + 1] = path + "".join(suffix)
+            return out
+        if a.startswith("--config="):
+            suffix = a[len("--config="):].partition(":")[1:]
+            out[i] = "--config=" + path + "".join(suffix)
+            return out
+    return out
+
+
 def _config_path(argv: list[str]) -> str | None:
     for i, a in enumerate(argv):
         if a == "--config" and i + 1 < len(argv):
@@ -223,26 +240,20 @@ def enable_compilation_cache() -> str | None:
 
 
 def one_line_errors(prog: str):
-    """Decorator: known user-facing errors -> 'prog: error: message' on stderr and exit status 2
-    (CheckFailed: 1); --help / --print_config -> 0."""
+    """Decorator: tofjax.errors.TofjaxError -> 'prog: error: message' on stderr and its exit
+    status (2; CheckFailed 1); --help / --print_config -> 0; any other exception propagates."""
 
     def wrap(fn):
         @functools.wraps(fn)
         def main(argv=None):
-            from tofjax.checkpointing import CheckpointError
-
             argv = list(sys.argv[1:] if argv is None else argv)
-            known: tuple = (UsageError, CheckpointError, OSError, ValueError, FloatingPointError, ImportError)
             try:
                 return int(fn(argv) or 0)
             except _Finished:
                 return 0
-            except CheckFailed as e:
+            except TofjaxError as e:  # expected: one line; anything else keeps its traceback
                 print(f"{prog}: error: {_first_line(e)}", file=sys.stderr)
-                return 1
-            except known as e:
-                print(f"{prog}: error: {_first_line(e)}", file=sys.stderr)
-                return 2
+                return e.exit_status
 
         return main
 

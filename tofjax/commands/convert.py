@@ -7,9 +7,9 @@ from __future__ import annotations
 import os
 
 from tofjax.commands.common import UsageError, one_line_errors, parse, require
+from tofjax.configs import CONFIG_DIR
 
-DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
-                              "experiments", "configs", "laser_tof.py")
+DEFAULT_CONFIG = os.path.join(CONFIG_DIR, "laser_tof.py")
 
 
 def _define(fv):

@@ -1,7 +1,7 @@
 """`tofjax demo --workdir W`: the whole experiment loop in minutes on a CPU.
 
 1. writes a small synthetic LASER-ToF-layout dataset (W/data, `tofjax make-data`),
-2. trains experiments/configs/synthetic_demo.py on it (W/run: checkpoints, logs, TensorBoard),
+2. trains tofjax/configs/synthetic_demo.py on it (W/run: checkpoints, logs, TensorBoard),
 3. evaluates the test split under the tof and tof_visual protocols against the nearest-fill and
    inverse-distance baselines,
 4. writes W/report/README.md with the tables, the training curve, REL-by-range plots and panels.
@@ -13,9 +13,9 @@ import json
 import os
 
 from tofjax.commands.common import UsageError, one_line_errors, parse, require
+from tofjax.configs import CONFIG_DIR
 
-DEMO_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                           "experiments", "configs", "synthetic_demo.py")
+DEMO_CONFIG = os.path.join(CONFIG_DIR, "synthetic_demo.py")  # shipped with the package
 
 
 def _define(fv):

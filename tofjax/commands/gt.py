@@ -19,12 +19,11 @@ import os
 import numpy as np
 
 from tofjax.commands.common import UsageError, one_line_errors, parse, require
-
-from .io import read_map, read_poses, write_depth_png, write_ply
-from .occlusion import OCCLUSION_FILTERS, check_occlusion_filter
-from .pipeline import GT_DEFAULTS, gt_from_map, simulate_map
-from .projection import check_pose
-
+from tofjax.errors import InputError
+from tofjax.groundtruth.io import read_map, read_poses, write_depth_png, write_ply
+from tofjax.groundtruth.occlusion import OCCLUSION_FILTERS, check_occlusion_filter
+from tofjax.groundtruth.pipeline import GT_DEFAULTS, gt_from_map, simulate_map
+from tofjax.groundtruth.projection import check_pose
 
 PROG = "tofjax gt"
 
@@ -66,26 +65,26 @@ def _define(fv):
 def _intrinsics(arg, height, width):
     """Parse --intrinsics; returns (K (4,), height, width)."""
     if arg is None:
-        raise ValueError("--intrinsics: required with --map (fx,fy,cx,cy or intrinsics.json)")
+        raise UsageError("--intrinsics: required with --map (fx,fy,cx,cy or intrinsics.json)")
     if arg.endswith(".json"):
         if not os.path.isfile(arg):
-            raise ValueError(f"--intrinsics: {arg}: file not found")
+            raise UsageError(f"--intrinsics: {arg}: file not found")
         d = json.loads(open(arg).read())
         try:
             K = [float(d[k]) for k in ("fx", "fy", "cx", "cy")]
         except KeyError as exc:
-            raise ValueError(f"--intrinsics: {arg}: missing key {exc}") from None
+            raise UsageError(f"--intrinsics: {arg}: missing key {exc}") from None
         height = height if height is not None else d.get("height")
         width = width if width is not None else d.get("width")
     else:
         try:
             K = [float(x) for x in arg.split(",")]
         except ValueError:
-            raise ValueError(f"--intrinsics: expected fx,fy,cx,cy, got {arg!r}") from None
+            raise UsageError(f"--intrinsics: expected fx,fy,cx,cy, got {arg!r}") from None
         if len(K) != 4:
-            raise ValueError(f"--intrinsics: expected 4 values fx,fy,cx,cy, got {len(K)}")
+            raise UsageError(f"--intrinsics: expected 4 values fx,fy,cx,cy, got {len(K)}")
     if height is None or width is None:
-        raise ValueError("--height/--width: required (or give an intrinsics.json that has them)")
+        raise UsageError("--height/--width: required (or give an intrinsics.json that has them)")
     return np.array(K), int(height), int(width)
 
 
@@ -95,37 +94,42 @@ def _run(args) -> str:
         try:
             window = int(window)
         except ValueError:
-            raise ValueError(f"--window: expected an odd integer or 'auto', got {window!r}") from None
+            raise UsageError(f"--window: expected an odd integer or 'auto', got {window!r}") from None
     check_occlusion_filter(args.occlusion_filter, "--occlusion-filter")
     filt = dict(occlusion_filter=args.occlusion_filter, window=window, tau0=args.tau0, alpha=args.alpha,
                 max_depth=args.max_depth)
     stamps = None
     if args.map:
         if not args.poses:
-            raise ValueError("--poses: required with --map")
+            raise UsageError("--poses: required with --map")
         K, h, w = _intrinsics(args.intrinsics, args.height, args.width)
         world = read_map(args.map)
         poses, stamps = read_poses(args.poses)
         for i, pose in enumerate(poses):
             check_pose(pose, f"{args.poses}: pose {i}")
     else:
-        from tofjax.data.synthetic import SCENE_KINDS, camera_trajectory, intrinsics_for_size, make_scene
+        from tofjax.data.synthetic import (
+            SCENE_KINDS,
+            camera_trajectory,
+            intrinsics_for_size,
+            make_scene,
+        )
 
         if args.simulate not in SCENE_KINDS:
-            raise ValueError(f"--simulate: unknown scene kind {args.simulate!r}; choose from {list(SCENE_KINDS)}")
+            raise UsageError(f"--simulate: unknown scene kind {args.simulate!r}; choose from {list(SCENE_KINDS)}")
         if args.frames < 1:
-            raise ValueError(f"--frames: must be >= 1, got {args.frames}")
+            raise UsageError(f"--frames: must be >= 1, got {args.frames}")
         h = args.height if args.height is not None else 120
         w = args.width if args.width is not None else 160
         if h < 1 or w < 1:
-            raise ValueError(f"--height/--width: image size must be >= 1, got {h} x {w}")
+            raise UsageError(f"--height/--width: image size must be >= 1, got {h} x {w}")
         K = _intrinsics(args.intrinsics, h, w)[0] if args.intrinsics else intrinsics_for_size(h, w)
         scene = make_scene(args.simulate, args.seed)
         poses = camera_trajectory(scene, args.frames, args.seed, step=args.step)
         world = simulate_map(scene, poses, args.seed, points_per_second=args.points_per_second,
                              scans_per_pose=args.scans_per_pose, range_noise=args.range_noise)
         if len(world) == 0:
-            raise ValueError(f"--simulate: no LiDAR returns in scene {args.simulate!r}")
+            raise InputError(f"--simulate: no LiDAR returns in scene {args.simulate!r}")
     gts = gt_from_map(world, poses, K, h, w, **filt)   # everything computed before writing
 
     if stamps is not None:

@@ -23,6 +23,7 @@ import sys
 
 import numpy as np
 
+from tofjax.errors import NonFiniteError
 from tofjax.commands.common import UsageError, one_line_errors, parse, require, warn
 from tofjax.logging_utils import compiling
 
@@ -169,7 +170,7 @@ def _single(fv) -> int:
     rgb_in, sparse_in, K_in, (top, left, oh, ow) = prepare(rgb, sparse, K, fv.fit, fv.rgb)
 
     config, model, variables, step = load_checkpoint(fv.workdir, fv.checkpoint)
-    max_depth = float(config.model.max_depth)
+    max_depth = float(config.data.get("max_depth", config.model.max_depth))  # as the loader clips
     valid, far = sparse_report(sparse_in, max_depth)
     src = fv.sparse + (f" + {fv.visual}" if fv.visual else "")
     if valid == 0:
@@ -184,7 +185,7 @@ def _single(fv) -> int:
         pred = np.asarray(predictor(model)(variables, batch))[0, ..., 0]
     pred = pred[:oh, :ow] if fv.fit == "pad" else pred
     if not np.all(np.isfinite(pred)):
-        raise ValueError(f"{fv.rgb}: the network returned non-finite depth; nothing written")
+        raise NonFiniteError(f"{fv.rgb}: the network returned non-finite depth; nothing written")
     preview = os.path.splitext(fv.out)[0] + "_preview.png"
     write_png(fv.out, depth_to_png16(pred))  # atomic: a temporary file, then a rename
     write_png(preview, colour_preview(pred, max_depth))
@@ -307,7 +308,7 @@ def _folders(fv) -> int:
         for (sub, name, sparse_path, (_, _, oh, ow), _, _), p in zip(batch_items, pred):
             p = p[:oh, :ow, 0] if fv.fit == "pad" else p[..., 0]
             if not np.all(np.isfinite(p)):
-                raise ValueError(f"{sparse_path}: the network returned non-finite depth; stopped here")
+                raise NonFiniteError(f"{sparse_path}: the network returned non-finite depth; stopped here")
             base = os.path.join(fv.out, sub)
             write_png(os.path.join(base, "depth", name + ".png"), depth_to_png16(p))
             write_png(os.path.join(base, "preview", name + ".png"), colour_preview(p, max_depth))

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from tofjax.errors import ConfigError, InputError
+
 FIT_MODES = ("none", "crop", "pad")
 MULTIPLE = 16
 
@@ -22,13 +24,13 @@ def fit_window(height: int, width: int, mode: str, multiple: int = MULTIPLE) -> 
     if mode == "crop":
         h, w = height // multiple * multiple, width // multiple * multiple
         if h == 0 or w == 0:
-            raise ValueError(f"{width}x{height}: smaller than {multiple} pixels, nothing to crop to")
+            raise InputError(f"{width}x{height}: smaller than {multiple} pixels, nothing to crop to")
         return (height - h) // 2, (width - w) // 2, h, w
     if mode == "pad":
         return 0, 0, -(-height // multiple) * multiple, -(-width // multiple) * multiple
     if mode == "none":
         return 0, 0, height, width
-    raise ValueError(f"fit: unknown mode {mode!r}; use one of {', '.join(FIT_MODES)}")
+    raise ConfigError(f"fit: unknown mode {mode!r}; use one of {', '.join(FIT_MODES)}")
 
 
 def fit_maps(maps: dict, K, mode: str, multiple: int = MULTIPLE) -> tuple[dict, np.ndarray]:

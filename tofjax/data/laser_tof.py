@@ -16,12 +16,11 @@ import os
 import cv2
 import numpy as np
 
+from tofjax.errors import DataError  # noqa: F401  (re-exported)
+
 SPLIT_KEYS = ("train", "val", "test")
 ENTRY_KEYS = ("rgb_name", "gt_name", "guide_name")
 
-
-class DataError(ValueError):
-    """Bad input data; the message names the file (or field) at fault."""
 
 
 def _read(path: str, flags: int) -> np.ndarray:

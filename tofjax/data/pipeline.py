@@ -155,12 +155,13 @@ class ProcessRecord:
 
     def __init__(self, source, *, num_points: int, seed: int, train: bool, visual_keep_fraction: float,
                  augment_cfg: AugmentConfig | None, local_batch: int = 1, process_index: int = 0,
-                 process_count: int = 1, num_real: int | None = None):
+                 process_count: int = 1, num_real: int | None = None, max_depth: float = 40.0):
         self.source, self.num_points, self.seed, self.train = source, num_points, int(seed), train
         if not 0.0 <= float(visual_keep_fraction) <= 1.0:
             raise DataError(f"visual_keep_fraction: must be in [0, 1], got {visual_keep_fraction}")
         self.visual_keep_fraction = float(visual_keep_fraction)
         self.augment_cfg = augment_cfg or AugmentConfig()
+        self.max_depth = float(max_depth)
         self.n = len(source)
         self.local_batch, self.process_index, self.process_count = (
             int(local_batch), int(process_index), int(process_count))
@@ -202,7 +203,7 @@ class ProcessRecord:
             rgb, sparse, gt, K = augment(rgb, sparse, gt, K, rng, self.augment_cfg)
         if self.num_real is not None and self.global_index(index) >= self.num_real:
             gt = np.zeros_like(gt)
-        return assemble_sample(rgb, sparse, gt, K, self.num_points, rng)
+        return assemble_sample(rgb, sparse, gt, K, self.num_points, rng, max_depth=self.max_depth)
 
 
 def _shard(shard_index, shard_count):
@@ -216,13 +217,14 @@ def make_dataset(source, *, batch_size: int, num_points: int = 2000, seed: int =
                  visual_keep_fraction: float = 1.0, num_epochs: int | None = None, worker_count: int = 0,
                  drop_remainder: bool | None = None, shard_index: int | None = None,
                  shard_count: int | None = None, augment_cfg: AugmentConfig | None = None,
-                 read_threads: int = 2, start_batch: int = 0) -> grain.IterDataset:
+                 read_threads: int = 2, start_batch: int = 0, max_depth: float = 40.0) -> grain.IterDataset:
     """grain IterDataset of this process's batches from any source with __len__ and load(i).
 
     batch_size is the per-process batch L (the global batch is L x shard_count); shard_index /
     shard_count default to jax.process_index() / jax.process_count(). See ProcessRecord for
     the order, which does not depend on the process count. start_batch skips that many global
-    batches (resuming a run written by another number of processes).
+    batches (resuming a run written by another number of processes). Sparse input and GT are
+    clipped to max_depth metres.
     """
     if len(source) == 0:
         raise DataError("dataset: the split has no records")
@@ -244,7 +246,8 @@ def make_dataset(source, *, batch_size: int, num_points: int = 2000, seed: int =
             num_real = total
     fn = ProcessRecord(source, num_points=num_points, seed=seed, train=train,
                        visual_keep_fraction=visual_keep_fraction, augment_cfg=augment_cfg,
-                       local_batch=batch_size, process_index=index, process_count=count, num_real=num_real)
+                       local_batch=batch_size, process_index=index, process_count=count, num_real=num_real,
+                       max_depth=max_depth)
     ds = ds.map_with_index(fn)
     if start_batch:
         ds = ds[int(start_batch) * batch_size:]
@@ -259,14 +262,21 @@ def make_loader(root: str, split: str, *, batch_size: int, num_points: int = 200
                 num_epochs: int | None = None, worker_count: int = 0, drop_remainder: bool | None = None,
                 split_file: str | None = None, data_format: str = "laser_tof",
                 image_size: tuple[int, int] | None = None, nyu_samples: int = 500,
-                fit: str | None = None, **kwargs) -> grain.IterDataset:
+                fit: str | None = None, augment: dict | None = None, **kwargs) -> grain.IterDataset:
     """Batches of a dataset at `root` (split JSON root/split.json by default): the LASER-ToF
     layout, or NYUv2 with data_format="nyu" (see `make_source`).
 
     Yields dicts rgb (B,H,W,3), sparse_depth (B,H,W,1), points (B,N,8), point_mask (B,N) bool,
     gt (B,H,W,1), K (B,4), numpy float32. The iterator is checkpointable
-    (`it.get_state()` / `it.set_state(state)`).
+    (`it.get_state()` / `it.set_state(state)`). augment: fields of AugmentConfig (training
+    only; config.data.augment).
     """
+    if augment is not None:
+        unknown = sorted(set(augment) - set(AugmentConfig.__dataclass_fields__))
+        if unknown:
+            raise DataError(f"data.augment: unknown field(s) {unknown}; known: "
+                            f"{sorted(AugmentConfig.__dataclass_fields__)}")
+        kwargs["augment_cfg"] = AugmentConfig(**dict(augment))
     src = make_source(root, split, data_format=data_format, input_mode=input_mode, split_file=split_file,
                       image_size=image_size, nyu_samples=nyu_samples, seed=seed, fit=fit)
     return make_dataset(src, batch_size=batch_size, num_points=num_points, seed=seed, train=train,

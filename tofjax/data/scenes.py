@@ -16,6 +16,8 @@ import dataclasses
 
 import numpy as np
 
+from tofjax.errors import ConfigError
+
 # name, albedo rgb in [0,1], texture kind, texture scale (m), IR reflectivity, specularity
 MATERIALS = (
     ("concrete", (0.55, 0.55, 0.53), "noise", 0.5, 0.60, 0.10),
@@ -315,7 +317,7 @@ _BUILDERS = {"corridor": _corridor, "hall": _hall, "stairs": _stairs, "courtyard
 def make_scene(kind: str, seed: int) -> Scene:
     """Procedural scene of the given kind (one of SCENE_KINDS); the same seed gives the same scene."""
     if kind not in _BUILDERS:
-        raise ValueError(f"make_scene: unknown scene kind {kind!r}; expected one of {SCENE_KINDS}")
+        raise ConfigError(f"make_scene: unknown scene kind {kind!r}; expected one of {SCENE_KINDS}")
     rng = np.random.default_rng([int(seed), SCENE_KINDS.index(kind)])
     boxes = _BUILDERS[kind](rng)
     return boxes.build(kind, int(seed), closed=boxes.closed, sky=kind == "courtyard")

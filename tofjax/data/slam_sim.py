@@ -13,6 +13,8 @@ import dataclasses
 import cv2
 import numpy as np
 
+from tofjax.errors import ConfigError
+
 
 @dataclasses.dataclass(frozen=True)
 class SlamConfig:
@@ -40,7 +42,7 @@ def detect_keypoints(rgb: np.ndarray, cfg: SlamConfig = SlamConfig()) -> np.ndar
     elif cfg.detector == "gftt":
         kps = cv2.GFTTDetector_create(maxCorners=cap, qualityLevel=0.01, minDistance=max(2, w // 100)).detect(gray, None)
     else:
-        raise ValueError(f"SlamConfig.detector: unknown detector {cfg.detector!r}; use orb, fast or gftt")
+        raise ConfigError(f"SlamConfig.detector: unknown detector {cfg.detector!r}; use orb, fast or gftt")
     if not kps:
         return np.zeros((0, 2), np.int64)
     pts = np.array([k.pt for k in kps], np.float64)

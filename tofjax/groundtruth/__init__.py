@@ -9,13 +9,42 @@ Conventions: poses are 4x4 camera-to-world, OpenCV camera axes (x right, y down,
 metres; depth maps are float32 z-depth in metres with 0 = empty; K is (fx, fy, cx, cy) pixels.
 """
 
-from .io import read_depth_png, read_map, read_ply, read_poses, write_depth_png, write_ply
-from .lidar import (LivoxPattern, ScanFrame, accumulate_map, drift_poses, exact_depth,
-                    scan_directions, simulate_scans, voxel_downsample)
-from .occlusion import (OCCLUSION_FILTERS, TABLE3_COLUMNS, apply_occlusion_filter, check_occlusion_filter,
-                        compare_depth, density, min_filter_occlusion, windowed_min_filter)
+from .io import (
+                    read_depth_png,
+                    read_map,
+                    read_ply,
+                    read_poses,
+                    write_depth_png,
+                    write_ply,
+)
+from .lidar import (
+                    LivoxPattern,
+                    ScanFrame,
+                    accumulate_map,
+                    drift_poses,
+                    exact_depth,
+                    scan_directions,
+                    simulate_scans,
+                    voxel_downsample,
+)
+from .occlusion import (
+                    OCCLUSION_FILTERS,
+                    TABLE3_COLUMNS,
+                    apply_occlusion_filter,
+                    check_occlusion_filter,
+                    compare_depth,
+                    density,
+                    min_filter_occlusion,
+                    windowed_min_filter,
+)
 from .pipeline import GT_DEFAULTS, auto_window, gt_from_map, simulate_map, simulated_gt
-from .projection import backproject_depth, check_pose, invert_pose, project_points, transform_points
+from .projection import (
+                    backproject_depth,
+                    check_pose,
+                    invert_pose,
+                    project_points,
+                    transform_points,
+)
 
 __all__ = [
     "project_points", "backproject_depth", "check_pose", "invert_pose", "transform_points",

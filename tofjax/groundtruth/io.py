@@ -14,6 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tofjax.errors import InputError
+
 __all__ = ["read_map", "read_ply", "write_ply", "read_poses", "write_depth_png", "read_depth_png"]
 
 _PLY_TYPES = {
@@ -27,7 +29,7 @@ _PLY_TYPES = {
 def _parse_header(raw: bytes, path: str):
     end = raw.find(b"end_header")
     if not raw.startswith(b"ply") or end < 0:
-        raise ValueError(f"{path}: not a PLY file (missing 'ply' magic or 'end_header')")
+        raise InputError(f"{path}: not a PLY file (missing 'ply' magic or 'end_header')")
     body_start = raw.index(b"\n", end) + 1
     lines = raw[:end].decode("ascii", errors="replace").splitlines()
     fmt, elements = None, []  # elements: [name, count, [(prop, dtype or ('list', ...))]]
@@ -41,15 +43,15 @@ def _parse_header(raw: bytes, path: str):
             elements.append([tok[1], int(tok[2]), []])
         elif tok[0] == "property":
             if not elements:
-                raise ValueError(f"{path}: PLY property before any element")
+                raise InputError(f"{path}: PLY property before any element")
             if tok[1] == "list":
                 elements[-1][2].append((tok[4], ("list", tok[2], tok[3])))
             elif tok[1] in _PLY_TYPES:
                 elements[-1][2].append((tok[2], _PLY_TYPES[tok[1]]))
             else:
-                raise ValueError(f"{path}: unknown PLY property type {tok[1]!r}")
+                raise InputError(f"{path}: unknown PLY property type {tok[1]!r}")
     if fmt not in ("ascii", "binary_little_endian"):
-        raise ValueError(f"{path}: PLY format {fmt!r} not supported (ascii, binary_little_endian)")
+        raise InputError(f"{path}: PLY format {fmt!r} not supported (ascii, binary_little_endian)")
     return fmt, elements, body_start
 
 
@@ -60,37 +62,37 @@ def read_ply(path) -> np.ndarray:
     fmt, elements, start = _parse_header(raw, path)
     names = [e[0] for e in elements]
     if "vertex" not in names:
-        raise ValueError(f"{path}: PLY has no 'vertex' element")
+        raise InputError(f"{path}: PLY has no 'vertex' element")
     vi = names.index("vertex")
     _, count, props = elements[vi]
     pnames = [p[0] for p in props]
     if not {"x", "y", "z"} <= set(pnames):
-        raise ValueError(f"{path}: PLY vertex element lacks x/y/z properties (has {pnames})")
+        raise InputError(f"{path}: PLY vertex element lacks x/y/z properties (has {pnames})")
     if any(isinstance(p[1], tuple) for p in props):
-        raise ValueError(f"{path}: list properties in the vertex element are not supported")
+        raise InputError(f"{path}: list properties in the vertex element are not supported")
     if fmt == "ascii":
         text = raw[start:].decode("ascii", errors="replace").splitlines()
         skip = sum(e[1] for e in elements[:vi])  # elements before vertex take one line each
         rows = text[skip : skip + count]
         if len(rows) < count:
-            raise ValueError(f"{path}: PLY truncated, {len(rows)} of {count} vertex lines")
+            raise InputError(f"{path}: PLY truncated, {len(rows)} of {count} vertex lines")
         try:
             table = np.array([r.split()[: len(props)] for r in rows], dtype=np.float64)
         except ValueError as exc:
-            raise ValueError(f"{path}: bad PLY vertex line ({exc})") from None
+            raise InputError(f"{path}: bad PLY vertex line ({exc})") from None
         if table.shape != (count, len(props)):
-            raise ValueError(f"{path}: PLY vertex lines do not have {len(props)} values")
+            raise InputError(f"{path}: PLY vertex lines do not have {len(props)} values")
         cols = [pnames.index(c) for c in "xyz"]
         pts = table[:, cols] if count else np.zeros((0, 3))
     else:
         offset = start
         for name, n, eprops in elements[:vi]:
             if any(isinstance(p[1], tuple) for p in eprops):
-                raise ValueError(f"{path}: list element {name!r} before 'vertex' not supported")
+                raise InputError(f"{path}: list element {name!r} before 'vertex' not supported")
             offset += n * np.dtype([(p, "<" + t) for p, t in eprops]).itemsize
         dtype = np.dtype([(p, "<" + t) for p, t in props])
         if len(raw) < offset + count * dtype.itemsize:
-            raise ValueError(f"{path}: PLY truncated, fewer than {count} vertices")
+            raise InputError(f"{path}: PLY truncated, fewer than {count} vertices")
         rec = np.frombuffer(raw, dtype=dtype, count=count, offset=offset)
         pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
     return pts
@@ -114,21 +116,21 @@ def read_map(path) -> np.ndarray:
     """A point-cloud map from .ply or .npy ((M, >=3) array, first three columns x, y, z)."""
     path = str(path)
     if not os.path.isfile(path):
-        raise ValueError(f"{path}: map file not found")
+        raise InputError(f"{path}: map file not found")
     suffix = Path(path).suffix.lower()
     if suffix == ".ply":
         pts = read_ply(path)
     elif suffix == ".npy":
         arr = _load_npy(path, "map")
         if arr.ndim != 2 or arr.shape[1] < 3:
-            raise ValueError(f"{path}: expected an (M, >=3) array, got shape {arr.shape}")
+            raise InputError(f"{path}: expected an (M, >=3) array, got shape {arr.shape}")
         pts = arr[:, :3].astype(np.float64)
     else:
-        raise ValueError(f"{path}: unknown map format {suffix!r} (use .ply or .npy)")
+        raise InputError(f"{path}: unknown map format {suffix!r} (use .ply or .npy)")
     if len(pts) == 0:
-        raise ValueError(f"{path}: the map is empty")
+        raise InputError(f"{path}: the map is empty")
     if not np.isfinite(pts).all():
-        raise ValueError(f"{path}: the map contains non-finite points")
+        raise InputError(f"{path}: the map contains non-finite points")
     return pts
 
 
@@ -139,7 +141,7 @@ def _load_npy(path: str, what: str) -> np.ndarray:
         return np.load(path, allow_pickle=False)
     except (ValueError, EOFError, OSError) as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ValueError(f"{path}: not a readable .npy {what} (truncated or corrupt? {msg})") from None
+        raise InputError(f"{path}: not a readable .npy {what} (truncated or corrupt? {msg})") from None
 
 
 def _quat_to_rot(qx, qy, qz, qw) -> np.ndarray:
@@ -165,12 +167,12 @@ def read_poses(path):
     """
     path = str(path)
     if not os.path.isfile(path):
-        raise ValueError(f"{path}: pose file not found")
+        raise InputError(f"{path}: pose file not found")
     stamps = None
     if path.lower().endswith(".npy"):
         arr = _load_npy(path, "pose array").astype(np.float64)
         if arr.ndim != 3 or arr.shape[1:] not in ((4, 4), (3, 4)):
-            raise ValueError(f"{path}: expected (F, 4, 4) or (F, 3, 4) poses, got {arr.shape}")
+            raise InputError(f"{path}: expected (F, 4, 4) or (F, 3, 4) poses, got {arr.shape}")
     else:
         rows = []
         for line in Path(path).read_text().splitlines():
@@ -179,10 +181,10 @@ def read_poses(path):
                 try:
                     rows.append([float(x) for x in line.replace(",", " ").split()])
                 except ValueError:
-                    raise ValueError(f"{path}: non-numeric pose line {line[:40]!r}") from None
+                    raise InputError(f"{path}: non-numeric pose line {line[:40]!r}") from None
         widths = {len(r) for r in rows}
         if not rows:
-            raise ValueError(f"{path}: no poses in file")
+            raise InputError(f"{path}: no poses in file")
         if widths == {16} or widths == {12}:
             arr = np.array(rows).reshape(len(rows), -1, 4)
         elif widths == {8}:
@@ -195,14 +197,14 @@ def read_poses(path):
         elif widths <= {3, 4} and 4 in widths:
             mat_rows = [r for r in rows if len(r) == 4]
             if len(mat_rows) % 4:
-                raise ValueError(f"{path}: 4x4 pose blocks incomplete ({len(mat_rows)} rows)")
+                raise InputError(f"{path}: 4x4 pose blocks incomplete ({len(mat_rows)} rows)")
             arr = np.array(mat_rows).reshape(-1, 4, 4)
         else:
-            raise ValueError(f"{path}: unrecognised pose layout (values per line: {sorted(widths)})")
+            raise InputError(f"{path}: unrecognised pose layout (values per line: {sorted(widths)})")
     if arr.shape[1] == 3:
         arr = np.concatenate([arr, np.tile([[[0.0, 0.0, 0.0, 1.0]]], (len(arr), 1, 1))], axis=1)
     if len(arr) == 0:
-        raise ValueError(f"{path}: no poses in file")
+        raise InputError(f"{path}: no poses in file")
     return arr, stamps
 
 
@@ -224,11 +226,11 @@ def write_depth_png(path, depth) -> None:
     """Save (H, W) metres as uint16 millimetres (0 = invalid, clipped to 65.535 m), atomically."""
     d = np.asarray(depth, dtype=np.float64)
     if d.ndim != 2 or d.size == 0:
-        raise ValueError(f"{path}: depth must be a non-empty (H, W) map, got shape {d.shape}")
+        raise InputError(f"{path}: depth must be a non-empty (H, W) map, got shape {d.shape}")
     mm = np.where(np.isfinite(d) & (d > 0), np.round(d * 1000.0), 0.0)
     ok, buf = cv2.imencode(".png", np.clip(mm, 0, 65535).astype(np.uint16))
     if not ok:
-        raise ValueError(f"{path}: PNG encoding failed")
+        raise InputError(f"{path}: PNG encoding failed")
     _atomic_write(Path(path), buf.tobytes())
 
 
@@ -236,7 +238,7 @@ def read_depth_png(path, scale: float = 1000.0) -> np.ndarray:
     """uint16 depth PNG -> (H, W) float32 metres (value / scale), 0 = invalid."""
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise ValueError(f"{path}: cannot read depth PNG")
+        raise InputError(f"{path}: cannot read depth PNG")
     if img.ndim != 2 or img.dtype != np.uint16:
-        raise ValueError(f"{path}: expected a single-channel uint16 PNG, got {img.dtype} {img.shape}")
+        raise InputError(f"{path}: expected a single-channel uint16 PNG, got {img.dtype} {img.shape}")
     return (img.astype(np.float32) / np.float32(scale)).astype(np.float32)

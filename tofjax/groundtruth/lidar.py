@@ -26,7 +26,15 @@ import dataclasses
 
 import numpy as np
 
-from .projection import check_pose, check_size, as_intrinsics, invert_pose, transform_points
+from tofjax.errors import ConfigError, InputError
+
+from .projection import (
+    as_intrinsics,
+    check_pose,
+    check_size,
+    invert_pose,
+    transform_points,
+)
 
 __all__ = [
     "LivoxPattern",
@@ -59,7 +67,7 @@ def scan_directions(start_time: float, n: int, pattern: LivoxPattern = LivoxPatt
     Returns (dirs (n, 3) float64 unit vectors, times (n,) float64 seconds).
     """
     if pattern.points_per_second <= 0 or pattern.beams < 1:
-        raise ValueError("pattern: points_per_second must be > 0 and beams >= 1")
+        raise ConfigError("pattern: points_per_second must be > 0 and beams >= 1")
     k = np.arange(int(n), dtype=np.float64)
     times = start_time + k / pattern.points_per_second
     # Beams fire round-robin; each beam sweeps the same rosette with its own phase.
@@ -115,10 +123,10 @@ def simulate_scans(
     """
     poses = np.asarray(cam_poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
-        raise ValueError(f"cam_poses: expected (F, 4, 4) with F >= 1, got {poses.shape}")
+        raise InputError(f"cam_poses: expected (F, 4, 4) with F >= 1, got {poses.shape}")
     ext = np.eye(4) if lidar_to_camera is None else check_pose(lidar_to_camera, "lidar_to_camera")
     if frame_seconds <= 0 or range_noise < 0 or not 0 <= min_range < max_range:
-        raise ValueError("frame_seconds > 0, range_noise >= 0 and 0 <= min_range < max_range required")
+        raise ConfigError("frame_seconds > 0, range_noise >= 0 and 0 <= min_range < max_range required")
     rng = np.random.default_rng(seed)
     n = max(1, int(round(frame_seconds * pattern.points_per_second)))
     frames = []

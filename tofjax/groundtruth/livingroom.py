@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tofjax.errors import DataError
+
 from .io import read_depth_png, read_poses
 from .occlusion import apply_occlusion_filter, check_occlusion_filter, compare_depth
 from .pipeline import GT_DEFAULTS
@@ -29,14 +31,14 @@ def load_sequence(root=DEFAULT_ROOT):
     """
     root = Path(root)
     if not (root / "odometry.log").is_file():
-        raise ValueError(f"{root}: not a Redwood sequence folder (no odometry.log)")
+        raise DataError(f"{root}: not a Redwood sequence folder (no odometry.log)")
     cam = json.loads((root / "camera_primesense.json").read_text())
     m = np.asarray(cam["intrinsic_matrix"], dtype=np.float64).reshape(3, 3).T  # column-major
     K = np.array([m[0, 0], m[1, 1], m[0, 2], m[1, 2]])
     poses, _ = read_poses(root / "odometry.log")
     files = sorted((root / "depth").glob("*.png"))
     if len(files) != len(poses):
-        raise ValueError(f"{root}: {len(files)} depth frames but {len(poses)} poses")
+        raise DataError(f"{root}: {len(files)} depth frames but {len(poses)} poses")
     depths = np.stack([read_depth_png(f) for f in files])
     return depths, poses, K
 

@@ -44,6 +44,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from tofjax.errors import ConfigError, InputError
+
 __all__ = ["min_filter_occlusion", "windowed_min_filter", "apply_occlusion_filter", "OCCLUSION_FILTERS",
            "check_occlusion_filter", "density", "compare_depth", "TABLE3_COLUMNS"]
 
@@ -54,14 +56,14 @@ OCCLUSION_FILTERS = ("tolerance", "min")
 def check_occlusion_filter(name, field: str = "occlusion_filter") -> str:
     """Return `name` if it is one of `OCCLUSION_FILTERS`, else a one-line ValueError naming `field`."""
     if name not in OCCLUSION_FILTERS:
-        raise ValueError(f"{field}: unknown filter {name!r}; choose from {list(OCCLUSION_FILTERS)}")
+        raise ConfigError(f"{field}: unknown filter {name!r}; choose from {list(OCCLUSION_FILTERS)}")
     return name
 
 
 def _check_depth(depth, name: str) -> np.ndarray:
     d = np.asarray(depth, dtype=np.float32)
     if d.ndim != 2 or d.size == 0:
-        raise ValueError(f"{name}: expected a non-empty (H, W) depth map, got shape {d.shape}")
+        raise InputError(f"{name}: expected a non-empty (H, W) depth map, got shape {d.shape}")
     return d
 
 
@@ -71,7 +73,7 @@ def _valid(d: np.ndarray) -> np.ndarray:
 
 def _check_window(window) -> int:
     if int(window) != window or window < 1 or window % 2 == 0:
-        raise ValueError(f"window: must be an odd integer >= 1, got {window}")
+        raise ConfigError(f"window: must be an odd integer >= 1, got {window}")
     return int(window)
 
 
@@ -108,7 +110,7 @@ def min_filter_occlusion(
     d = _check_depth(depth, "depth")
     window = _check_window(window)
     if not (np.isfinite(tau0) and tau0 >= 0 and np.isfinite(alpha) and alpha >= 0):
-        raise ValueError(f"tau0/alpha: must be finite and >= 0, got tau0={tau0}, alpha={alpha}")
+        raise ConfigError(f"tau0/alpha: must be finite and >= 0, got tau0={tau0}, alpha={alpha}")
     valid = _valid(d)
     d_min = _window_min_of_returns(d, valid, window)
     tau = np.maximum(np.float32(tau0), np.float32(alpha) * d_min)
@@ -177,7 +179,7 @@ def density(depth, region=None) -> float:
         return float(valid.mean())
     region = np.asarray(region, dtype=bool)
     if region.shape != d.shape:
-        raise ValueError(f"region: shape {region.shape} does not match depth {d.shape}")
+        raise InputError(f"region: shape {region.shape} does not match depth {d.shape}")
     n = int(region.sum())
     return float((valid & region).sum() / n) if n else 0.0
 
@@ -201,7 +203,7 @@ def compare_depth(test, ref, *, max_depth: float | None = None) -> dict:
     t = _check_depth(test, "test")
     r = _check_depth(ref, "ref")
     if t.shape != r.shape:
-        raise ValueError(f"test/ref: shapes differ, {t.shape} vs {r.shape}")
+        raise InputError(f"test/ref: shapes differ, {t.shape} vs {r.shape}")
     vt, vr = _valid(t), _valid(r)
     if max_depth is not None:
         vr = vr & (r <= max_depth)

@@ -4,9 +4,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from .lidar import LivoxPattern, accumulate_map, drift_poses, simulate_scans, voxel_downsample
+from tofjax.errors import ConfigError, InputError
+
+from .lidar import (
+    LivoxPattern,
+    accumulate_map,
+    drift_poses,
+    simulate_scans,
+    voxel_downsample,
+)
 from .occlusion import apply_occlusion_filter, check_occlusion_filter
-from .projection import as_intrinsics, check_points, check_pose, check_size, project_points
+from .projection import (
+    as_intrinsics,
+    check_points,
+    check_pose,
+    check_size,
+    project_points,
+)
 
 __all__ = ["gt_from_map", "simulate_map", "simulated_gt", "auto_window", "GT_DEFAULTS"]
 
@@ -64,7 +78,7 @@ def gt_from_map(points_world, poses, K, height: int, width: int, *,
     if poses.shape == (4, 4):
         poses = poses[None]
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
-        raise ValueError(f"poses: expected (F, 4, 4) with F >= 1, got {poses.shape}")
+        raise InputError(f"poses: expected (F, 4, 4) with F >= 1, got {poses.shape}")
     h, w = check_size(height, width)
     K = as_intrinsics(K)
     check_occlusion_filter(occlusion_filter)   # before the projections, not after
@@ -87,10 +101,10 @@ def simulate_map(scene, poses, seed: int, **options) -> np.ndarray:
     opt = {**GT_DEFAULTS, **options}
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
-        raise ValueError(f"poses: expected (F, 4, 4) with F >= 1, got {poses.shape}")
+        raise InputError(f"poses: expected (F, 4, 4) with F >= 1, got {poses.shape}")
     reps = int(opt["scans_per_pose"])
     if reps < 1:
-        raise ValueError(f"scans_per_pose: must be >= 1, got {reps}")
+        raise InputError(f"scans_per_pose: must be >= 1, got {reps}")
     scan_poses = np.repeat(poses, reps, axis=0)
     frames = simulate_scans(
         scene, scan_poses, seed=seed, frame_seconds=opt["frame_seconds"],
@@ -122,13 +136,13 @@ def simulated_gt(scene, poses, K, height: int, width: int, seed: int, **options)
     """
     unknown = set(options) - set(GT_DEFAULTS)
     if unknown:
-        raise ValueError(f"simulated_gt: unknown options {sorted(unknown)} (known: {sorted(GT_DEFAULTS)})")
+        raise ConfigError(f"simulated_gt: unknown options {sorted(unknown)} (known: {sorted(GT_DEFAULTS)})")
     opt = {**GT_DEFAULTS, **options}
     check_size(height, width)
     check_occlusion_filter(opt["occlusion_filter"])   # fail before the slow scan simulation
     world = simulate_map(scene, poses, seed, **opt)
     if len(world) == 0:
-        raise ValueError("simulated_gt: the simulated scans returned no points (nothing in range)")
+        raise InputError("simulated_gt: the simulated scans returned no points (nothing in range)")
     return gt_from_map(world, poses, K, height, width, occlusion_filter=opt["occlusion_filter"],
                        window=opt["window"], tau0=opt["tau0"], alpha=opt["alpha"],
                        max_depth=opt["max_depth"])

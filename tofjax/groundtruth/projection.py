@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from tofjax.errors import InputError
+
 __all__ = [
     "as_intrinsics",
     "check_points",
@@ -34,15 +36,15 @@ def check_points(points, name: str = "points") -> np.ndarray:
     """Validate a point cloud: (M, 3) finite floats, M >= 1. Returns float64 (M, 3)."""
     arr = np.asarray(points)
     if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name}: expected shape (M, 3), got {arr.shape}")
+        raise InputError(f"{name}: expected shape (M, 3), got {arr.shape}")
     if arr.shape[0] == 0:
-        raise ValueError(f"{name}: the point cloud is empty (M = 0)")
+        raise InputError(f"{name}: the point cloud is empty (M = 0)")
     if not np.issubdtype(arr.dtype, np.number):
-        raise ValueError(f"{name}: expected numbers, got dtype {arr.dtype}")
+        raise InputError(f"{name}: expected numbers, got dtype {arr.dtype}")
     arr = arr.astype(np.float64, copy=False)
     if not np.isfinite(arr).all():
         bad = ~np.isfinite(arr).all(axis=1)
-        raise ValueError(f"{name}: {int(bad.sum())} of {arr.shape[0]} points are not finite (NaN/inf)")
+        raise InputError(f"{name}: {int(bad.sum())} of {arr.shape[0]} points are not finite (NaN/inf)")
     return arr
 
 
@@ -50,15 +52,15 @@ def check_pose(pose, name: str = "cam_to_world", atol: float = 1e-4) -> np.ndarr
     """Validate a 4x4 rigid transform (orthonormal rotation, det +1, last row 0 0 0 1)."""
     arr = np.asarray(pose, dtype=np.float64)
     if arr.shape != (4, 4):
-        raise ValueError(f"{name}: expected a 4x4 matrix, got shape {arr.shape}")
+        raise InputError(f"{name}: expected a 4x4 matrix, got shape {arr.shape}")
     if not np.isfinite(arr).all():
-        raise ValueError(f"{name}: pose contains non-finite values")
+        raise InputError(f"{name}: pose contains non-finite values")
     if not np.allclose(arr[3], [0.0, 0.0, 0.0, 1.0], atol=atol):
-        raise ValueError(f"{name}: last row must be [0 0 0 1], got {arr[3].tolist()}")
+        raise InputError(f"{name}: last row must be [0 0 0 1], got {arr[3].tolist()}")
     rot = arr[:3, :3]
     err = np.abs(rot.T @ rot - np.eye(3)).max()
     if err > atol or np.linalg.det(rot) < 0:
-        raise ValueError(
+        raise InputError(
             f"{name}: not a rigid transform (|R^T R - I| = {err:.2e}, det R = {np.linalg.det(rot):.4f})"
         )
     return arr
@@ -68,7 +70,7 @@ def check_size(height, width) -> tuple[int, int]:
     """Validate an image size; both must be integers >= 1."""
     h, w = int(height), int(width)
     if h != height or w != width or h < 1 or w < 1:
-        raise ValueError(f"image size: height and width must be integers >= 1, got {height} x {width}")
+        raise InputError(f"image size: height and width must be integers >= 1, got {height} x {width}")
     return h, w
 
 
@@ -78,9 +80,9 @@ def as_intrinsics(K) -> np.ndarray:
     if arr.shape == (3, 3):
         arr = np.array([arr[0, 0], arr[1, 1], arr[0, 2], arr[1, 2]])
     if arr.shape != (4,):
-        raise ValueError(f"K: expected (fx, fy, cx, cy) or a 3x3 matrix, got shape {arr.shape}")
+        raise InputError(f"K: expected (fx, fy, cx, cy) or a 3x3 matrix, got shape {arr.shape}")
     if not np.isfinite(arr).all() or arr[0] <= 0 or arr[1] <= 0:
-        raise ValueError(f"K: focal lengths must be finite and > 0, got {arr.tolist()}")
+        raise InputError(f"K: focal lengths must be finite and > 0, got {arr.tolist()}")
     return arr
 
 
@@ -173,7 +175,7 @@ def backproject_depth(depth, K, cam_to_world=None, *, stride: int = 1) -> np.nda
     """
     d = np.asarray(depth, dtype=np.float64)
     if d.ndim != 2 or d.size == 0:
-        raise ValueError(f"depth: expected a non-empty (H, W) map, got shape {d.shape}")
+        raise InputError(f"depth: expected a non-empty (H, W) map, got shape {d.shape}")
     fx, fy, cx, cy = as_intrinsics(K)
     v, u = np.mgrid[0 : d.shape[0] : stride, 0 : d.shape[1] : stride]
     z = d[::stride, ::stride]

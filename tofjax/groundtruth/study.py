@@ -25,6 +25,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from tofjax.errors import ConfigError, InputError
+
 from .lidar import LivoxPattern, accumulate_map, drift_poses, simulate_scans
 from .occlusion import apply_occlusion_filter, check_occlusion_filter, compare_depth
 from .pipeline import GT_DEFAULTS
@@ -101,12 +103,17 @@ def static_vs_motion(kind: str, seed: int = 0, **options) -> dict:
       {w: {"maps": {"static", "motion"}, "scores": {pair: `score_gt` dict}}}, `points` counts
       and the options used.
     """
-    from tofjax.data.synthetic import camera_trajectory, intrinsics_for_size, make_scene, render_frame
+    from tofjax.data.synthetic import (
+        camera_trajectory,
+        intrinsics_for_size,
+        make_scene,
+        render_frame,
+    )
 
     opt = {**STUDY_DEFAULTS, **options}
     unknown = set(options) - set(STUDY_DEFAULTS)
     if unknown:
-        raise ValueError(f"static_vs_motion: unknown options {sorted(unknown)}")
+        raise ConfigError(f"static_vs_motion: unknown options {sorted(unknown)}")
     check_occlusion_filter(opt["occlusion_filter"])
     h, w = opt["height"], opt["width"]
     scene = make_scene(kind, seed)
@@ -133,7 +140,7 @@ def static_vs_motion(kind: str, seed: int = 0, **options) -> dict:
     raw = {}
     for name, cloud in (("static", static_map), ("motion", motion_map)):
         if len(cloud) == 0:
-            raise ValueError(f"static_vs_motion: no {name} LiDAR returns in scene {kind!r}")
+            raise InputError(f"static_vs_motion: no {name} LiDAR returns in scene {kind!r}")
         raw[name] = project_points(cloud, p0, K, h, w, max_depth=opt["max_depth"])
     return dict(kind=kind, seed=seed, pose=p0, exact=exact, raw=raw,
                 occlusion_filter=opt["occlusion_filter"], windows=_filter_and_score(raw, exact, opt),
@@ -153,7 +160,7 @@ def refilter(result: dict, occlusion_filter: str, **filter_options) -> dict:
     """
     unknown = set(filter_options) - {"windows", "tau0", "alpha"}
     if unknown:
-        raise ValueError(f"refilter: unknown options {sorted(unknown)} (known: alpha, tau0, windows)")
+        raise ConfigError(f"refilter: unknown options {sorted(unknown)} (known: alpha, tau0, windows)")
     check_occlusion_filter(occlusion_filter)
     opt = {**result["options"], **filter_options, "occlusion_filter": occlusion_filter}
     return {**result, "occlusion_filter": occlusion_filter, "options": opt,

@@ -8,6 +8,8 @@ import os
 
 import numpy as np
 
+from tofjax.errors import InputError
+
 
 TENSORS = ("enc_0", "enc_1", "enc_2", "enc_3", "enc_4", "branch3d", "pred_init", "pred_2",
            "pred_4", "guide", "conf", "pred")
@@ -18,12 +20,12 @@ TIE_ULPS = 8.0
 def load_io(path: str) -> dict[str, np.ndarray]:
     """Read an IO fixture; one-line errors for a missing file or missing inputs."""
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such IO file")
+        raise InputError(f"{path}: no such IO file")
     with np.load(path) as data:
         io = {k: np.asarray(data[k]) for k in data.files}
     missing = [k for k in ("rgb", "dep", "pc") if k not in io]
     if missing:
-        raise ValueError(f"{path}: missing input arrays {missing} (need rgb, dep, pc)")
+        raise InputError(f"{path}: missing input arrays {missing} (need rgb, dep, pc)")
     return io
 
 

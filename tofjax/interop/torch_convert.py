@@ -23,6 +23,8 @@ from typing import Mapping
 import jax
 import numpy as np
 
+from tofjax.errors import InputError, MissingExtraError
+
 # Keys of the reference state dict that its forward pass never uses.
 _UNUSED_PATTERNS = (
     re.compile(r"\.num_batches_tracked$"),
@@ -45,27 +47,27 @@ def load_state_dict(path: str) -> dict[str, np.ndarray]:
     """Read a reference state dict: `.npz` keyed by torch names, or a torch `.pt`/`.pth`
     (a checkpoint dict holding `net`, or a bare state dict; needs the `torch` extra)."""
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such state-dict file")
+        raise InputError(f"{path}: no such state-dict file")
     if path.endswith(".npz"):
         try:
             with np.load(path) as data:
                 return {k: np.asarray(data[k]) for k in data.files}
         except Exception as exc:  # zipfile / pickle errors say little about the file
-            raise ValueError(f"{path}: not a readable .npz state dict ({exc})") from None
+            raise InputError(f"{path}: not a readable .npz state dict ({exc})") from None
     if path.endswith((".pt", ".pth")):
         try:
             import torch
         except ImportError:
-            raise ImportError(f"{path}: reading torch checkpoints needs torch "
+            raise MissingExtraError(f"{path}: reading torch checkpoints needs torch "
                               "(pip install 'tofjax[torch]'), or export the state dict to .npz") from None
         try:
             obj = torch.load(path, map_location="cpu", weights_only=False)
         except Exception as exc:  # truncated zip, bad pickle, ...: torch's messages omit the file
             msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-            raise ValueError(f"{path}: not a readable torch checkpoint (truncated or corrupt? "
+            raise InputError(f"{path}: not a readable torch checkpoint (truncated or corrupt? "
                              f"{type(exc).__name__}: {msg[:160]})") from None
         return _state_dict_of(obj, path)
-    raise ValueError(f"{path}: unknown state-dict format (expected .npz, .pt or .pth)")
+    raise InputError(f"{path}: unknown state-dict format (expected .npz, .pt or .pth)")
 
 
 def _state_dict_of(obj, path: str) -> dict[str, np.ndarray]:
@@ -76,11 +78,11 @@ def _state_dict_of(obj, path: str) -> dict[str, np.ndarray]:
     else:
         where = path
     if not isinstance(obj, Mapping):
-        raise ValueError(f"{where} is a {type(obj).__name__}, not a state dict (save model.state_dict())")
+        raise InputError(f"{where} is a {type(obj).__name__}, not a state dict (save model.state_dict())")
     not_tensors = [k for k, v in obj.items() if not hasattr(v, "detach")]
     if not_tensors:
         keys = ", ".join(sorted(map(str, obj))[:6]) + (", ..." if len(obj) > 6 else "")
-        raise ValueError(f"{where}: not a state dict of tensors and no 'net' entry "
+        raise InputError(f"{where}: not a state dict of tensors and no 'net' entry "
                          f"(keys: {keys}); expected the reference's checkpoint with 'net' or a bare state dict")
     # DataParallel checkpoints prefix every key with "module.".
     return {k.removeprefix("module."): v.detach().cpu().numpy() for k, v in obj.items()}
@@ -176,7 +178,7 @@ def convert_state_dict(state_dict: Mapping[str, np.ndarray], cfg, source: str = 
     problems = [f"{name}: {', '.join(keys)}" for name, keys in
                 (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)) if keys]
     if problems:
-        raise ValueError(f"{source} does not match the ToFormer config: " + "; ".join(problems))
+        raise InputError(f"{source} does not match the ToFormer config: " + "; ".join(problems))
     return variables
 
 

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tofjax.errors import CheckFailed, InputError
+
 GROUPS = (("branch3d", "encoder.branch3d_stage0."), ("encoder", "encoder."),
           ("decoder", "decoder."), ("dyspn", "dyspn."))
 GRAD_FLOOR, BN_FLOOR, ADAMW_ATOL, ANALYTIC_ZERO_ATOL, LOSS_RTOL = 1e-4, 1e-5, 1e-6, 1e-6, 1e-6
@@ -54,12 +56,12 @@ def fp64_path(train_step_path: str) -> str:
 
 def load_npz(path: str, what: str) -> dict[str, np.ndarray]:
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such {what} file")
+        raise InputError(f"{path}: no such {what} file")
     try:
         with np.load(path, allow_pickle=False) as data:
             return {k: np.asarray(data[k]) for k in data.files}
     except Exception as exc:  # zipfile / format errors name neither the file nor the problem
-        raise ValueError(f"{path}: not a readable .npz {what} ({exc})") from None
+        raise InputError(f"{path}: not a readable .npz {what} ({exc})") from None
 
 
 def check_train_step_file(ts: dict, path: str) -> None:
@@ -69,7 +71,7 @@ def check_train_step_file(ts: dict, path: str) -> None:
     if not any(k.startswith("grad/") for k in ts):
         missing.append("grad/*")
     if missing:
-        raise ValueError(f"{path}: not a train-step fixture, missing {missing}")
+        raise InputError(f"{path}: not a train-step fixture, missing {missing}")
 
 
 def group_of(name: str) -> str:
@@ -100,7 +102,7 @@ def run_step(variables: dict, cfg, batch: dict, ts: dict):
     steps_per_epoch = int(ts["warmup_batches"])  # the reference's len(loader_train)
     lr0 = float(train.learning_rate_fn(config, steps_per_epoch)(0))
     if not np.isclose(lr0, float(ts["lr_step1"]), rtol=1e-6, atol=0.0):
-        raise ValueError(f"reference schedule gives lr {lr0:.7e} at step 1, the fixture {float(ts['lr_step1']):.7e}")
+        raise CheckFailed(f"reference schedule gives lr {lr0:.7e} at step 1, the fixture {float(ts['lr_step1']):.7e}")
     loss_cfg = ml_collections.ConfigDict({"max_depth": float(cfg.max_depth), "l1_weight": 1.0,
                                           "l2_weight": 1.0})
     state = train.train_state_from_variables(variables, config, model, steps_per_epoch)
@@ -117,7 +119,7 @@ def run_step(variables: dict, cfg, batch: dict, ts: dict):
 
     loss, grads, new_state, finite = jax.device_get(step(state, batch, knn))
     if not bool(finite):
-        raise FloatingPointError("tofjax's training step is non-finite on this fixture")
+        raise CheckFailed("tofjax's training step is non-finite on this fixture")
     return (float(loss), to_torch_names(grads), to_torch_names(new_state.batch_stats, "batch_stats"),
             to_torch_names(new_state.params))
 
@@ -230,7 +232,7 @@ def run(state_dict_path: str, io_path: str, train_step_path: str, verbose: bool 
 
     io = load_io(io_path)
     if "gt" not in io:
-        raise ValueError(f"{io_path}: a train-step check needs the IO file's 'gt'")
+        raise InputError(f"{io_path}: a train-step check needs the IO file's 'gt'")
     ts = load_npz(train_step_path, "train-step fixture")
     check_train_step_file(ts, train_step_path)
     path64 = fp64_path(train_step_path)

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from tofjax.errors import ConfigError
 from tofjax.models.decoder import Decoder
 from tofjax.models.encoder import Encoder
 from tofjax.models.spn import DySPN
@@ -92,9 +93,9 @@ def check_switches(cfg) -> None:
     """ValueError (one line) for a switch value the model does not know, before anything is built."""
     for name in ("use_branch3d", "use_stage0_lgfi", "use_dyspn"):
         if not isinstance(cfg[name], bool):
-            raise ValueError(f"model.{name}={cfg[name]!r}: must be True or False")
+            raise ConfigError(f"model.{name}={cfg[name]!r}: must be True or False")
     if cfg.branch3d_interaction not in BRANCH3D_INTERACTIONS:
-        raise ValueError(f"model.branch3d_interaction={cfg.branch3d_interaction!r}: use one of "
+        raise ConfigError(f"model.branch3d_interaction={cfg.branch3d_interaction!r}: use one of "
                          f"{', '.join(map(repr, BRANCH3D_INTERACTIONS))}")
 
 
@@ -130,7 +131,7 @@ def example_batch(batch_size: int, height: int, width: int, num_points: int,
 
 def check_input_size(height: int, width: int) -> None:
     if height % 16 or width % 16 or height == 0 or width == 0:
-        raise ValueError(f"ToFormer: image size {height}x{width} is not divisible by 16; "
+        raise ConfigError(f"ToFormer: image size {height}x{width} is not divisible by 16; "
                          "pad or crop the batch (e.g. 480x640, 240x320, 228x304 -> 224x304)")
 
 

@@ -4,7 +4,12 @@ Use: `tofjax train --config experiments/configs/laser_tof.py --workdir runs/lase
      `--config.batch_size=4` etc. override any field; an unknown field is an error.
 """
 
+import dataclasses
+
 import ml_collections
+
+from tofjax.data.augment import AugmentConfig
+from tofjax.models.toformer import model_config
 
 
 def get_config() -> ml_collections.ConfigDict:
@@ -26,19 +31,18 @@ def get_config() -> ml_collections.ConfigDict:
     d.val_split = "val"
     d.test_split = "test"
     d.worker_count = 0  # grain worker processes; 0 = in-process (deterministic, checkpointable)
+    # metres: sparse input and GT are clipped to this range by the loader, in training,
+    # evaluation and predict alike (keep it equal to model.max_depth and loss.max_depth).
+    d.max_depth = 40.0
+    # Training-time augmentation (tofjax.data.augment.AugmentConfig, the reference's recipe):
+    # flip, rotation, colour jitter, depth noise and holes. Evaluation never augments.
+    d.augment = ml_collections.ConfigDict(dataclasses.asdict(AugmentConfig()))
 
-    # Model: overrides of tofjax.models.toformer.model_config() (same field names).
-    c.model = m = ml_collections.ConfigDict()
-    m.knn_k = 20  # neighbours per point in the EdgeConv layers
-    m.max_depth = 40.0  # metres; output clamp and loss clamp
-    # Ablation switches (experiments/configs/ablation.py sets them per row of the paper's table).
-    m.use_dyspn = True  # False: no DySPN refinement (the decoder's guidance/confidence heads stay)
-    m.use_stage0_lgfi = True  # False: no LGFI block in stage 0, hence no MXCA
-    m.use_branch3d = True  # False: no 3D point branch, stage 0 on the 64 2D channels
-    m.branch3d_interaction = "jpp"  # "jpp" (dense-to-dense) | "sparse_to_dense" (the paper's w/o JPP)
-    m.spn_iterations = 3
-    m.point_features = "reference"
-    m.knn_block_size = 0  # 0 = dense kNN; >0 trades speed for memory at large N
+    # Model: every field of tofjax.models.toformer.model_config() (its comments say what each
+    # one does), so that any of them can be set here or on the command line, e.g.
+    # --config.model.drop_path_rate=0.1; experiments/configs/ablation.py sets the ablation
+    # switches (use_dyspn, use_stage0_lgfi, use_branch3d, branch3d_interaction) per row.
+    c.model = model_config()
 
     # Optimiser: AdamW, linear warm-up over epoch 1, then x decay_factor at each decay epoch.
     c.optim = o = ml_collections.ConfigDict()

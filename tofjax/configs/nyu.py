@@ -21,6 +21,7 @@ def get_config():
     c.data.width = 304
     c.data.num_points = 500  # the 500 uniform samples are also the only sparse input
     c.data.input_mode = "tof"  # the 500 uniform GT samples are the only sparse input
+    c.data.max_depth = 10.0  # metres, indoors
     c.model.max_depth = 10.0
     c.loss.max_depth = 10.0
     return c
