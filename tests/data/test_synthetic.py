@@ -1,6 +1,5 @@
 """Synthetic scenes: API of docs/CONTRACTS.md, geometry sanity, determinism, speed."""
 
-import time
 
 import numpy as np
 import pytest
@@ -70,12 +69,14 @@ def test_scenes_are_large_and_seeded():
         make_scene("cave", 0)
 
 
-def test_render_speed_640x480():
+def test_render_at_640x480():
+    """The full LASER-ToF size renders (its speed is measured by experiments/bench_data.py, not
+    here: a timed test fails on a loaded machine)."""
     scene = make_scene("hall", 0)
     pose = camera_trajectory(scene, 2, 0)[0]
-    t0 = time.perf_counter()
-    render_frame(scene, pose, intrinsics_for_size(480, 640), 480, 640)
-    assert time.perf_counter() - t0 < 3.0   # ~0.2 s measured; loose for a loaded machine
+    frame = render_frame(scene, pose, intrinsics_for_size(480, 640), 480, 640)
+    assert frame["rgb"].shape == (480, 640, 3) and frame["depth"].shape == (480, 640)
+    assert (frame["depth"] > 0).mean() > 0.5
 
 
 @pytest.mark.parametrize("kind", SCENE_KINDS)
