@@ -106,17 +106,20 @@ class Branch3D(nn.Module):
         f2d = conv(24, 3, "preConv.0")(enc_0)
         f2d = CoordAtt(name="preConv.1")(f2d, train)
         pixels = scatter.point_pixels(points)
-        f = jnp.concatenate([point_features(points, cfg.point_features),
-                             scatter.gather_at_pixels(f2d, pixels)], axis=-1)   # (B, N, 32)
+        # Named scopes label the kernels' ops in profiles (experiments/bench_train.py).
+        with jax.named_scope("point_gather"):
+            f = jnp.concatenate([point_features(points, cfg.point_features),
+                                 scatter.gather_at_pixels(f2d, pixels)], axis=-1)   # (B, N, 32)
 
         extras, layer_outputs = {}, []
         for i, width in enumerate((64, 64, 128)):
-            if knn_override is not None:
-                idx = jnp.asarray(knn_override[i], jnp.int32)
-            elif cfg.knn_block_size:
-                idx = knn_ops.knn_blocked(f, cfg.knn_k, mask, cfg.knn_block_size)
-            else:
-                idx = knn_ops.knn(f, cfg.knn_k, mask)
+            with jax.named_scope("knn"):
+                if knn_override is not None:
+                    idx = jnp.asarray(knn_override[i], jnp.int32)
+                elif cfg.knn_block_size:
+                    idx = knn_ops.knn_blocked(f, cfg.knn_k, mask, cfg.knn_block_size)
+                else:
+                    idx = knn_ops.knn(f, cfg.knn_k, mask)
             extras[f"knn_idx_{i + 1}"] = idx
             extras[f"knn_features_{i + 1}"] = f
             f = EdgeConv(width, name=f"conv{i + 1}")(f, idx, mask, train)
@@ -133,7 +136,8 @@ class Branch3D(nn.Module):
         if cfg.branch3d_interaction != "jpp":
             raise ValueError(f"model.branch3d_interaction={cfg.branch3d_interaction!r}: "
                              "use 'jpp' or 'sparse_to_dense'")
-        grid = jax.nn.softmax(scatter.jpp_pool(desc, pixels, mask, cells), axis=-1)  # (B, H/2, W/2, 64)
+        with jax.named_scope("jpp"):
+            grid = jax.nn.softmax(scatter.jpp_pool(desc, pixels, mask, cells), axis=-1)  # (B, H/2, W/2, 64)
         for name in ("dcn5", "dcn6"):
             grid = DCNv4(modulation_init=cfg.dcn_modulation_init, name=f"{name}.0")(grid)
             grid = nn.leaky_relu(batch_norm(train, f"{name}.1")(grid), 0.2)
