@@ -42,6 +42,8 @@ def _sub_jaxprs(eqn):
 
 
 def _count(jaxpr, totals: dict) -> None:
+    from tofjax.ops.image import TRANSPOSED_CONV_SCOPE
+
     for eqn in jaxpr.eqns:
         for sub in _sub_jaxprs(eqn):
             _count(sub, totals)
@@ -54,7 +56,10 @@ def _count(jaxpr, totals: dict) -> None:
             dense = float(np.prod(out)) * per_output
             dilation = float(np.prod(eqn.params["lhs_dilation"]))  # transposed conv: zeros inserted
             totals["conv"] += dense / dilation
-            totals["conv_torch"] += dense
+            # ops.image's stride-2 transposed conv runs as four phase convolutions on the input
+            # grid; torch counts it per output pixel, 4x their multiply-adds.
+            phases = TRANSPOSED_CONV_SCOPE in str(eqn.source_info.name_stack)
+            totals["conv_torch"] += dense * (4.0 if phases else 1.0)
         elif name == "dot_general":
             (contract, _), _ = eqn.params["dimension_numbers"]
             lhs = eqn.invars[0].aval.shape

@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tofjax.ops.image import (channel_pools, conv_transpose_3x3_s2, coordinate_pools,
+from tofjax.ops.image import (channel_pools, conv3x3_stride2, conv_transpose_3x3_s2,
+                              coordinate_pools,
                               depthwise_conv3x3, max_pool2x2, reflection_pad1,
                               resize_bilinear_align_corners, spatial_pools)
 
@@ -222,3 +223,62 @@ def test_conv_transpose_single_tap_positions():
             expect = np.zeros((6, 8), np.float32)
             expect[2 * 1 - 1 + a, 2 * 2 - 1 + e] = 1.0
             np.testing.assert_allclose(got, expect, atol=1e-6)
+
+
+def test_conv_transpose_gradients_match_lax_input_dilated_form():
+    # The phase decomposition must have the gradients of the direct (input-dilated) form.
+    x = jnp.asarray(_rand(73, 2, 5, 6, 3))
+    kern = jnp.asarray(_rand(74, 3, 3, 3, 4))
+
+    def direct(x, k):
+        return jax.lax.conv_general_dilated(x, k[::-1, ::-1], (1, 1), ((1, 2), (1, 2)),
+                                            lhs_dilation=(2, 2),
+                                            dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    def loss(f):
+        return jax.jit(jax.grad(lambda x, k: jnp.sum(jnp.sin(f(x, k))), argnums=(0, 1)))
+
+    for got, want in zip(loss(conv_transpose_3x3_s2)(x, kern), loss(direct)(x, kern)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+
+
+# ---------------------------------------------------------------- Conv2d(k3, stride 2, pad 1)
+
+def _loop_conv3x3_stride2(x, kern):
+    """torch Conv2d(k3, s2, p1) from its definition: out[y, x] = sum in[2y-1+a, 2x-1+b] W[a, b]."""
+    b, h, w, cin = x.shape
+    cout = kern.shape[-1]
+    ho, wo = (h + 1) // 2, (w + 1) // 2
+    out = np.zeros((b, ho, wo, cout), np.float64)
+    for bb in range(b):
+        for y in range(ho):
+            for xx in range(wo):
+                for a in range(3):
+                    for e in range(3):
+                        iy, ix = 2 * y - 1 + a, 2 * xx - 1 + e
+                        if 0 <= iy < h and 0 <= ix < w:
+                            out[bb, y, xx] += x[bb, iy, ix].astype(np.float64) @ kern[a, e]
+    return out
+
+
+@pytest.mark.parametrize("hw", [(6, 8), (5, 7), (1, 1), (2, 3)])
+def test_conv3x3_stride2_loop(hw):
+    x = _rand(75, 2, *hw, 3)
+    kern = _rand(76, 3, 3, 3, 2)
+    got = np.asarray(jax.jit(conv3x3_stride2)(jnp.asarray(x), jnp.asarray(kern)))
+    np.testing.assert_allclose(got, _loop_conv3x3_stride2(x, kern), rtol=1e-5, atol=1e-5)
+
+
+def test_conv3x3_stride2_gradients_match_lax_strided_form():
+    x = jnp.asarray(_rand(77, 2, 7, 6, 3))
+    kern = jnp.asarray(_rand(78, 3, 3, 3, 4))
+
+    def direct(x, k):
+        return jax.lax.conv_general_dilated(x, k, (2, 2), ((1, 1), (1, 1)),
+                                            dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    def grads(f):
+        return jax.jit(jax.grad(lambda x, k: jnp.sum(jnp.sin(f(x, k))), argnums=(0, 1)))(x, kern)
+
+    for got, want in zip(grads(conv3x3_stride2), grads(direct)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)

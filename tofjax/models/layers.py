@@ -125,7 +125,11 @@ class BasicBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x, train: bool = False):
-        out = conv(self.features, 3, "conv1", stride=self.stride, use_bias=False)(x)
+        if self.stride == 2:
+            out = Conv3x3Stride2(self.features, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)),
+                                 use_bias=False, name="conv1")(x)
+        else:
+            out = conv(self.features, 3, "conv1", stride=self.stride, use_bias=False)(x)
         out = nn.relu(batch_norm(train, "bn1")(out))
         out = conv(self.features, 3, "conv2", use_bias=False)(out)
         out = batch_norm(train, "bn2")(out)
@@ -143,8 +147,27 @@ class Downsample(nn.Module):
 
     @nn.compact
     def __call__(self, x, train: bool = False):
-        x = conv(self.features, 1, "0", stride=self.stride, use_bias=False)(x)
+        # A 1x1 conv with stride s reads every s-th pixel: subsample first, then a stride-1
+        # conv, whose gradients stay on XLA:CPU's fast path (the strided form's do not).
+        x = conv(self.features, 1, "0", use_bias=False)(x[:, ::self.stride, ::self.stride])
         return batch_norm(train, "1")(x)
+
+
+class Conv3x3Stride2(nn.Conv):
+    """nn.Conv(features, (3, 3), strides=2, padding=1, use_bias=False) computed by
+    `ops.image.conv3x3_stride2` (whose gradients stay on XLA:CPU's fast convolution path).
+
+    An nn.Conv subclass with nn.Conv's own variable ("kernel", (3, 3, Cin, Cout), its init),
+    so weights, checkpoints and the per-layer cost counter (`tofjax.flops`) see a plain conv.
+    """
+
+    @nn.compact
+    def __call__(self, x):
+        if tuple(self.kernel_size) != (3, 3) or self.use_bias:
+            raise ValueError("Conv3x3Stride2: a 3x3 kernel without bias only")
+        kernel = self.param("kernel", self.kernel_init, (3, 3, x.shape[-1], self.features),
+                            self.param_dtype)
+        return image_ops.conv3x3_stride2(x, kernel)
 
 
 class CoordAtt(nn.Module):

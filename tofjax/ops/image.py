@@ -93,17 +93,70 @@ def reflection_pad1(x: jax.Array) -> jax.Array:
     return jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
 
 
+def _conv_same_stride1(x: jax.Array, kernel: jax.Array, padding) -> jax.Array:
+    """Plain stride-1, undilated NHWC x HWIO convolution (XLA:CPU's fast path, both ways)."""
+    return jax.lax.conv_general_dilated(x, kernel, window_strides=(1, 1), padding=padding,
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+TRANSPOSED_CONV_SCOPE = "conv_transpose_3x3_s2_phases"
+
+
 def conv_transpose_3x3_s2(x: jax.Array, kernel: jax.Array) -> jax.Array:
     """torch ConvTranspose2d(k=3, stride=2, padding=1, output_padding=1), no bias, in NHWC.
+
+    Computed per output phase (sub-pixel decomposition): with out[y] = sum over y = 2i - 1 + a
+    of in[i] W[a], even rows take in[m] W[1] and odd rows in[m] W[2] + in[m + 1] W[0] (per axis),
+    so the four phases (row, column parity) are stride-1 convolutions of the input with 1x1,
+    1x2, 2x1 and 2x2 sub-kernels, interleaved. The direct form (an input-dilated convolution)
+    and its kernel gradient (a kernel-dilated one) fall off XLA:CPU's fast convolution path
+    (a naive loop at ~1 GFLOP/s); these four do not, forward or backward, and do the same
+    9 multiply-adds per input pixel and tap.
 
     Args:
       x: (B, H, W, Cin).
       kernel: (3, 3, Cin, Cout), the torch weight (Cin, Cout, kh, kw) transposed to
-        (kh, kw, Cin, Cout) without flipping; the flip of the transposed convolution is done here.
+        (kh, kw, Cin, Cout) without flipping.
     Returns:
       (B, 2H, 2W, Cout).
     """
-    flipped = kernel[::-1, ::-1]
-    return jax.lax.conv_general_dilated(
-        x, flipped, window_strides=(1, 1), padding=((1, 2), (1, 2)), lhs_dilation=(2, 2),
-        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    b, h, w, _ = x.shape
+    cout = kernel.shape[-1]
+    nxt = (2, 0)  # taps (in[m], in[m + 1]) of an odd phase use W[2], W[0]
+    # The scope name marks the phases as one transposed convolution for tofjax.flops.
+    with jax.named_scope(TRANSPOSED_CONV_SCOPE):
+        p00 = _conv_same_stride1(x, kernel[1:2, 1:2], ((0, 0), (0, 0)))
+        p01 = _conv_same_stride1(x, kernel[1:2][:, nxt], ((0, 0), (0, 1)))
+        p10 = _conv_same_stride1(x, kernel[nxt, 1:2], ((0, 1), (0, 0)))
+        p11 = _conv_same_stride1(x, kernel[nxt, :][:, nxt], ((0, 1), (0, 1)))
+    even_rows = jnp.stack([p00, p01], axis=3)                   # (B, H, W, 2 col phases, C)
+    odd_rows = jnp.stack([p10, p11], axis=3)
+    out = jnp.stack([even_rows, odd_rows], axis=2)              # (B, H, 2, W, 2, C)
+    return out.reshape(b, 2 * h, 2 * w, cout)
+
+
+def conv3x3_stride2(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """torch Conv2d(k=3, stride=2, padding=1), no bias, in NHWC.
+
+    Computed on the four parity phases of the input (space-to-depth): per axis out[m] =
+    in[2m - 1] W[0] + in[2m] W[1] + in[2m + 1] W[2] = odd[m - 1] W[0] + even[m] W[1] + odd[m] W[2],
+    so the output is the sum of stride-1 convolutions of the phases with 1x1, 1x2, 2x1 and 2x2
+    sub-kernels. The strided form's gradients are an input-dilated and a kernel-dilated
+    convolution, which XLA:CPU runs as a naive loop; these are on its fast path.
+
+    Args:
+      x: (B, H, W, Cin); odd H or W is zero-padded (same output as torch).
+      kernel: (3, 3, Cin, Cout) (nn.Conv's HWIO kernel).
+    Returns:
+      (B, ceil(H/2), ceil(W/2), Cout).
+    """
+    b, h, w, c = x.shape
+    x = jnp.pad(x, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)))
+    phases = x.reshape(b, (h + 1) // 2, 2, (w + 1) // 2, 2, c)
+    even_even, even_odd = phases[:, :, 0, :, 0], phases[:, :, 0, :, 1]
+    odd_even, odd_odd = phases[:, :, 1, :, 0], phases[:, :, 1, :, 1]
+    prev = (0, 2)  # taps (odd[m - 1], odd[m]) use W[0], W[2]
+    out = _conv_same_stride1(even_even, kernel[1:2, 1:2], ((0, 0), (0, 0)))
+    out = out + _conv_same_stride1(even_odd, kernel[1:2][:, prev], ((0, 0), (1, 0)))
+    out = out + _conv_same_stride1(odd_even, kernel[prev, 1:2], ((1, 0), (0, 0)))
+    return out + _conv_same_stride1(odd_odd, kernel[prev, :][:, prev], ((1, 0), (1, 0)))

@@ -11,12 +11,67 @@ import jax
 import jax.numpy as jnp
 
 
-def bilinear_gather(image: jax.Array, rows: jax.Array, cols: jax.Array) -> jax.Array:
-    """Sample one image bilinearly at fractional pixel positions, zero outside.
+def corner_table(images: jax.Array) -> jax.Array:
+    """The 2x2 neighbourhood of every bilinear cell, one row per cell and group.
 
-    Each of the four corners contributes only when it lies inside the image (the rule of
-    torchvision's deform_conv2d and of DCNv4), so a sample half a pixel past the border gets
-    half the border value.
+    Args:
+      images: (N, H, W, G, C), G channel groups sampled at their own positions.
+    Returns:
+      (N, H + 1, W + 1, G, 4, C): entry [n, i, j, g] holds the corners (i-1, j-1), (i-1, j),
+      (i, j-1), (i, j) of image n, group g, zero where a corner lies outside the image.
+    """
+    padded = jnp.pad(images, ((0, 0), (1, 1), (1, 1), (0, 0), (0, 0)))
+    return jnp.stack([padded[:, :-1, :-1], padded[:, :-1, 1:],
+                      padded[:, 1:, :-1], padded[:, 1:, 1:]], axis=4)
+
+
+def gather_corners(images: jax.Array, rows: jax.Array, cols: jax.Array
+                   ) -> tuple[jax.Array, jax.Array]:
+    """The four bilinear corners of fractional pixel positions and their weights, zero outside.
+
+    Each corner contributes only when it lies inside the image (the rule of torchvision's
+    deform_conv2d and of DCNv4), so a sample half a pixel past the border gets half the border
+    value: corners are read from the zero-padded `corner_table`, one gather of a whole 2x2
+    neighbourhood per sample, from one flat table of every image and group. XLA:CPU runs a
+    gather, and in the backward pass its scatter-add, row by row: one 4C-wide row instead of
+    four C-wide ones, and no batch dimensions, is what makes the pair cheap.
+
+    Args:
+      images: (N, H, W, G, C).
+      rows, cols: (N, H', W', G, K) float pixel coordinates (K samples per output pixel and
+        group) into image n, group g.
+    Returns:
+      corners (N, H', W', G, K, 4, C) and weights (N, H', W', G, K, 4); the sample is
+      sum_q weights[..., q] * corners[..., q, :].
+    """
+    n, h, w, g, c = images.shape
+    table = corner_table(images).reshape(n * (h + 1) * (w + 1) * g, 4, c)
+    r0 = jnp.floor(rows)
+    c0 = jnp.floor(cols)
+    fr, fc = rows - r0, cols - c0
+    r0, c0 = r0.astype(jnp.int32), c0.astype(jnp.int32)
+    # A cell whose four corners are all outside reads nothing (weight 0, any valid row).
+    touches = (r0 >= -1) & (r0 < h) & (c0 >= -1) & (c0 < w)
+    image_id = jax.lax.broadcasted_iota(jnp.int32, rows.shape, 0)
+    group_id = jax.lax.broadcasted_iota(jnp.int32, rows.shape, 3)
+    flat = ((image_id * (h + 1) + (r0 + 1)) * (w + 1) + (c0 + 1)) * g + group_id
+    corners = table[jnp.where(touches, flat, 0)]
+    weights = jnp.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc], axis=-1)
+    return corners, jnp.where(touches[..., None], weights, 0.0)
+
+
+def weighted_sum(weights: jax.Array, values: jax.Array, axes: int) -> jax.Array:
+    """sum over the last `axes` axes of weights (..., *A) times values (..., *A, C) -> (..., C)."""
+    lead = weights.shape[: weights.ndim - axes]
+    count = 1
+    for d in weights.shape[weights.ndim - axes:]:
+        count *= d
+    return jnp.einsum("...k,...kc->...c", weights.reshape(lead + (count,)),
+                      values.reshape(lead + (count, values.shape[-1])))
+
+
+def bilinear_gather(image: jax.Array, rows: jax.Array, cols: jax.Array) -> jax.Array:
+    """Sample one image bilinearly at fractional pixel positions, zero outside (`gather_corners`).
 
     Args:
       image: (H, W, C).
@@ -24,20 +79,11 @@ def bilinear_gather(image: jax.Array, rows: jax.Array, cols: jax.Array) -> jax.A
     Returns:
       (*S, C).
     """
-    h, w, c = image.shape
-    flat = image.reshape(h * w, c)
-    r0 = jnp.floor(rows)
-    c0 = jnp.floor(cols)
-    fr, fc = rows - r0, cols - c0
-    r0, c0 = r0.astype(jnp.int32), c0.astype(jnp.int32)
-    out = jnp.zeros(rows.shape + (c,), image.dtype)
-    for dr, dc, weight in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc),
-                           (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
-        r, cc = r0 + dr, c0 + dc
-        inside = (r >= 0) & (r < h) & (cc >= 0) & (cc < w)
-        idx = jnp.where(inside, r * w + cc, 0)
-        out = out + jnp.where(inside, weight, 0.0)[..., None] * flat[idx]
-    return out
+    shape = rows.shape
+    flat = (1, rows.size, 1, 1, 1)
+    corners, weights = gather_corners(image[None, :, :, None, :], rows.reshape(flat),
+                                      cols.reshape(flat))
+    return weighted_sum(weights, corners, 1).reshape(shape + (image.shape[-1],))
 
 
 def _kernel_grid(height: int, width: int, dtype) -> tuple[jax.Array, jax.Array]:
@@ -70,12 +116,11 @@ def dcnv4_sample(value: jax.Array, offset_mask: jax.Array, groups: int) -> jax.A
     base_r, base_c = _kernel_grid(h, w, value.dtype)
     base_r = base_r.reshape(h, w, 3, 3).transpose(0, 1, 3, 2).reshape(h, w, 9)
     base_c = base_c.reshape(h, w, 3, 3).transpose(0, 1, 3, 2).reshape(h, w, 9)
-    rows = base_r[None, :, :, None, :] + dy
+    rows = base_r[None, :, :, None, :] + dy                      # (B, H, W, G, 9)
     cols = base_c[None, :, :, None, :] + dx
-    value_g = value.reshape(b, h, w, groups, cg).transpose(0, 3, 1, 2, 4)  # (B, G, H, W, Cg)
-    rows, cols = rows.transpose(0, 3, 1, 2, 4), cols.transpose(0, 3, 1, 2, 4)  # (B, G, H, W, 9)
-    sampled = jax.vmap(jax.vmap(bilinear_gather))(value_g, rows, cols)  # (B, G, H, W, 9, Cg)
-    out = jnp.einsum("bghwkc,bghwk->bhwgc", sampled, modulation.transpose(0, 3, 1, 2, 4))
+    corners, weights = gather_corners(value.reshape(b, h, w, groups, cg), rows, cols)
+    # One weighted sum over the 9 kernel points x 4 corners, in the output's own layout.
+    out = weighted_sum(modulation[..., None] * weights, corners, 2)   # (B, H, W, G, Cg)
     return out.reshape(b, h, w, c)
 
 
@@ -93,5 +138,6 @@ def deformable_propagation(depth: jax.Array, offsets: jax.Array, affinity: jax.A
     base_r, base_c = _kernel_grid(h, w, depth.dtype)
     rows = base_r[None] + offsets[..., 0::2]
     cols = base_c[None] + offsets[..., 1::2]
-    sampled = jax.vmap(bilinear_gather)(depth, rows, cols)[..., 0]  # (B, H, W, 9)
-    return jnp.sum(sampled * affinity, axis=-1, keepdims=True)
+    corners, weights = gather_corners(depth[:, :, :, None, :], rows[:, :, :, None],
+                                      cols[:, :, :, None])      # (B, H, W, 1, 9, 4, 1)
+    return weighted_sum(affinity[:, :, :, None, :, None] * weights, corners, 2)[:, :, :, 0]
