@@ -42,6 +42,16 @@ def shard_batch(batch: dict, mesh) -> dict:
     return jax.device_put({k: np.asarray(v) for k, v in batch.items()}, batch_sharding(mesh))
 
 
+def fetch(tree):
+    """Device values -> host numpy (a replicated array that spans other processes' devices is
+    read from this process's copy)."""
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return np.asarray(x.addressable_data(0))
+        return np.asarray(x)
+    return jax.tree.map(one, tree)
+
+
 def pad_batch(batch: dict, multiple: int, size: int = 0) -> tuple[dict, np.ndarray]:
     """Pad a (possibly short, last) batch to at least `size` samples, rounded up to a multiple of
     `multiple`, by repeating sample 0 (a fixed size keeps a jitted step from recompiling).

@@ -289,27 +289,36 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
     with MetricWriter(workdir, "train", resume_step=start) as train_log, \
             MetricWriter(workdir, "val", resume_step=start) as val_log:
         bar = tqdm(range(start, total), initial=start, total=total, desc="train", disable=not progress)
+        # No host round trip per step: steps are dispatched asynchronously, the next batch is
+        # loaded and put on the devices while the current step runs, and the metrics (the
+        # non-finite flags of every step since the last read included) are read at log steps.
+        # on_nonfinite="stop" reads the flag every step, since it must stop at that step.
+        batch = parallel.shard_batch(next(data_it), mesh) if start < total else None
+        pending: list = []  # the device-side `finite` flag of each step since the last read
         for step in bar:
             epoch = step // spe
             scale_weights = losses.scale_weights_for_epoch(epoch, sched)
             weights = jnp.asarray(scale_weights, jnp.float32)
-            batch = parallel.shard_batch(next(data_it), mesh)
             with compiling("the train step") if step == start else contextlib.nullcontext():
                 state, m = p_train(state, batch, weights, jax.random.fold_in(dropout_base, step))
-            m = jax.device_get(m)  # a sync per step: non-finite steps are caught as they happen
-            if not bool(m["finite"]):
-                skipped += 1
-                msg = f"step {step + 1}: non-finite loss {float(m['loss'])} or gradient"
-                if config.on_nonfinite == "stop":
-                    raise NonFiniteError(msg + "; stopping (config.on_nonfinite='stop')")
-                log.warning("%s; update skipped (%d so far)", msg, skipped)
+            pending.append(m["finite"])
             done = step + 1
-            if done % config.log_every_steps == 0 or done == total or not bool(m["finite"]):
-                train_log.write_scalars(done, {**{k: v for k, v in m.items()}, "epoch": epoch + 1,
-                                               "skipped_steps": skipped,
-                                               **dict(zip(("w_full", "w_half", "w_quarter"),
-                                                          scale_weights))})
-                bar.set_postfix(loss=f"{float(m['loss']):.4f}", epoch=epoch + 1)
+            log_now = done % config.log_every_steps == 0 or done == total
+            if log_now or config.on_nonfinite == "stop":
+                bad = [done - len(pending) + 1 + i for i, ok in enumerate(parallel.fetch(pending)) if not ok]
+                pending = []
+                if bad:
+                    skipped += len(bad)
+                    msg = f"step {', '.join(map(str, bad))}: non-finite loss or gradient"
+                    if config.on_nonfinite == "stop":
+                        raise NonFiniteError(msg + "; stopping (config.on_nonfinite='stop')")
+                    log.warning("%s; update skipped (%d so far)", msg, skipped)
+                if log_now or bad:
+                    m = parallel.fetch(m)
+                    train_log.write_scalars(done, {**m, "epoch": epoch + 1, "skipped_steps": skipped,
+                                                   **dict(zip(("w_full", "w_half", "w_quarter"),
+                                                              scale_weights))})
+                    bar.set_postfix(loss=f"{float(m['loss']):.4f}", epoch=epoch + 1)
             end_of_epoch = done % spe == 0
             val_metrics = None
             if evaluator is not None and ((end_of_epoch and (epoch + 1) % config.eval_every_epochs == 0)
@@ -320,9 +329,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
                 val_metrics = {k: float(v) for k, v in results["model"]["metrics"].items()}
                 val_log.write_scalars(done, val_metrics)
             if done % ckpt_every == 0 or done == total or val_metrics is not None:
+                # Before the next batch is drawn: the saved data position is `done` batches.
                 checkpointing.save(manager, done, state, data_it, config,
                                    metrics={"rmse": val_metrics["rmse"]}
                                    if val_metrics and np.isfinite(val_metrics["rmse"]) else None)
+            if done < total:
+                batch = parallel.shard_batch(next(data_it), mesh)
     manager.wait_until_finished()
     manager.close()
     return state
