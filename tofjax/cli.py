@@ -18,6 +18,7 @@ COMMANDS = {
     "eval": ("tofjax.commands.eval", "evaluate a checkpoint under a protocol"),
     "predict": ("tofjax.commands.predict", "complete one RGB + sparse depth pair"),
     "convert": ("tofjax.commands.convert", "turn a reference torch checkpoint into an orbax checkpoint"),
+    "export": ("tofjax.commands.export", "the network with its weights as StableHLO, ONNX or IREE"),
     "bench": ("tofjax.bench", "parameters, FLOPs, compile time, latency and memory"),
     "demo": ("tofjax.demo", "synthetic data -> short training -> evaluation report"),
 }

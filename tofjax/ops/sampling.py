@@ -91,7 +91,11 @@ def deformable_propagation(depth: jax.Array, offsets: jax.Array, affinity: jax.A
     """
     _, h, w, _ = depth.shape
     base_r, base_c = _kernel_grid(h, w, depth.dtype)
-    rows = base_r[None] + offsets[..., 0::2]
-    cols = base_c[None] + offsets[..., 1::2]
+    # (dy, dx) pairs by a reshape rather than stride-2 slices: same values, and IREE's llvm-cpu
+    # backend materialises a strided slice of the float16-rounded offsets as a whole-image stack
+    # buffer (over its 32 KiB limit at any useful size).
+    pairs = offsets.reshape(offsets.shape[:-1] + (9, 2))
+    rows = base_r[None] + pairs[..., 0]
+    cols = base_c[None] + pairs[..., 1]
     sampled = jax.vmap(bilinear_gather)(depth, rows, cols)[..., 0]  # (B, H, W, 9)
     return jnp.sum(sampled * affinity, axis=-1, keepdims=True)

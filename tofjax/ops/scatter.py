@@ -51,10 +51,11 @@ def jpp_pool(descriptors: jax.Array, pixels: jax.Array, mask: jax.Array | None,
     inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
     if mask is not None:
         inside = inside & mask.astype(bool)
-    # Dropped points go to an extra segment that is sliced off.
-    segment = jnp.where(inside, rows * w + cols, h * w)
-
-    def pool_one(desc, seg):
-        return jax.ops.segment_sum(desc, seg, num_segments=h * w + 1)[: h * w]
-
-    return jax.vmap(pool_one)(descriptors, segment).reshape(b, h, w, c)
+    # Dropped points go to an extra segment per batch element that is sliced off. One
+    # segment-sum over the flattened batch instead of a vmap: the same sums, and a scatter
+    # without batching dimensions, which ONNX converters (jax2onnx) can express as ScatterND.
+    cells = h * w + 1
+    segment = jnp.where(inside, rows * w + cols, h * w) + jnp.arange(b)[:, None] * cells
+    pooled = jax.ops.segment_sum(descriptors.reshape(b * n, c), segment.reshape(b * n),
+                                 num_segments=b * cells)
+    return pooled.reshape(b, cells, c)[:, : h * w].reshape(b, h, w, c)

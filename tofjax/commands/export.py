@@ -1,0 +1,115 @@
+"""`tofjax export`: the network with its weights baked in, as StableHLO, ONNX or IREE.
+
+    tofjax export (--workdir W [--checkpoint best|latest|STEP] | --state-dict FILE.npz|.pt | --random-init)
+                  --format stablehlo|onnx|iree --height H --width W [--batch B] [--points N] --out PATH
+                  [--dynamic batch,size[,points] | --dynamic none]   (StableHLO only)
+                  [--iree-target-cpu host|CPU]                      (IREE only)
+
+Flags may be spelled with hyphens or underscores (--state-dict = --state_dict). Writes PATH and
+PATH.json (shapes, source checkpoint, tofjax version; for ONNX the op types). Inputs and
+output are those of `tofjax.export`; run the file with `tofjax.export.load(PATH)`.
+ONNX needs the onnx extra, IREE the iree extra (README, "Export").
+"""
+
+from __future__ import annotations
+
+import os
+
+from tofjax.commands.common import UsageError, one_line_errors, parse, require
+
+
+def _define(fv):
+    from absl import flags
+
+    from tofjax.export import FORMATS
+
+    flags.DEFINE_string("workdir", None, "run folder with checkpoints (weights source 1 of 3)", flag_values=fv)
+    flags.DEFINE_string("checkpoint", "latest", "with --workdir: latest, best or a step number", flag_values=fv)
+    flags.DEFINE_string("state_dict", None, "(--state-dict) reference torch state dict .npz, or .pt/.pth "
+                        "(needs torch) (weights source 2 of 3)", flag_values=fv)
+    flags.DEFINE_boolean("random_init", False, "(--random-init) freshly initialised weights, for trying "
+                         "a runtime out (weights source 3 of 3)", flag_values=fv)
+    flags.DEFINE_integer("seed", 0, "with --random-init: the init seed", flag_values=fv)
+    flags.DEFINE_enum("format", None, list(FORMATS), "artifact format", flag_values=fv)
+    flags.DEFINE_integer("height", None, "image height, a multiple of 16", flag_values=fv)
+    flags.DEFINE_integer("width", None, "image width, a multiple of 16", flag_values=fv)
+    flags.DEFINE_integer("batch", 1, "batch size", flag_values=fv)
+    flags.DEFINE_integer("points", 2000, "points per sample (pad with point_mask False)", flag_values=fv)
+    flags.DEFINE_string("out", None, "artifact path; the JSON goes to PATH.json", flag_values=fv)
+    flags.DEFINE_string("dynamic", "batch,size", "StableHLO: symbolic dims, any of batch,size,points, "
+                        "or none (the other formats are static)", flag_values=fv)
+    flags.DEFINE_string("iree_target_cpu", "host", "(--iree-target-cpu) IREE: LLVM CPU to compile for; "
+                        "host = this machine's", flag_values=fv)
+
+
+def _underscored(argv: list[str]) -> list[str]:
+    """--state-dict=X -> --state_dict=X: the issue's hyphenated spelling for absl's names."""
+    out = []
+    for arg in argv:
+        if arg.startswith("--") and len(arg) > 2:
+            name, sep, value = arg[2:].partition("=")
+            arg = "--" + name.replace("-", "_") + sep + value
+        out.append(arg)
+    return out
+
+
+def _weights(fv):
+    """-> (model config, variables, source record) from the one weights flag given."""
+    given = [name for name in ("workdir", "state_dict") if fv[name].value] + (["random_init"] if fv.random_init else [])
+    if len(given) != 1:
+        raise UsageError("give exactly one of --workdir, --state-dict, --random-init"
+                         + (f" (got {', '.join('--' + g.replace('_', '-') for g in given)})" if given else ""))
+    from tofjax.models.toformer import model_config
+
+    if fv.workdir:
+        from tofjax import train
+        from tofjax.evaluate import load_checkpoint
+
+        config, _, variables, step = load_checkpoint(fv.workdir, fv.checkpoint)
+        source = {"kind": "workdir", "path": os.path.abspath(fv.workdir), "checkpoint": fv.checkpoint, "step": step}
+        return train.model_config_from(config), variables, source
+    cfg = model_config()
+    if fv.state_dict:
+        from tofjax.interop.torch_convert import load_reference_variables
+
+        try:
+            variables = load_reference_variables(fv.state_dict, cfg)
+        except ImportError as e:  # a .pt without torch installed
+            raise UsageError(str(e)) from None
+        return cfg, variables, {"kind": "state_dict", "path": os.path.abspath(fv.state_dict)}
+    import jax
+
+    from tofjax.models.toformer import ToFormer, example_batch
+
+    variables = jax.jit(ToFormer(cfg).init)(jax.random.key(fv.seed), example_batch(1, 32, 32, max(cfg.knn_k, 32)))
+    return cfg, variables, {"kind": "random_init", "seed": fv.seed}
+
+
+@one_line_errors("tofjax export")
+def main(argv: list[str]) -> int:
+    fv = parse("tofjax export", _underscored(argv), _define)
+    require(fv, "format", "height", "width", "out")
+    from tofjax import export as exported
+    from tofjax.export import build
+
+    shapes = build.Shapes(batch=fv.batch, height=fv.height, width=fv.width, points=fv.points)
+    from tofjax.models.toformer import model_config
+
+    # Before any weights are read; a workdir's own knn_k is checked again by export_model.
+    build.check_shapes(shapes, knn_k=model_config().knn_k)
+    dynamic = () if fv.dynamic in ("", "none") else tuple(d.strip() for d in fv.dynamic.split(","))
+    if fv.format != "stablehlo" and fv["dynamic"].present and dynamic:
+        raise UsageError(f"--dynamic: only StableHLO artifacts have symbolic dims (--format {fv.format} is static)")
+    needs = {"stablehlo": ["flatbuffers"], "onnx": ["jax2onnx", "onnx"], "iree": ["iree.compiler"]}[fv.format]
+    try:
+        for module in needs:
+            exported.require(module)
+    except ImportError as e:
+        raise UsageError(str(e)) from None
+    cfg, variables, source = _weights(fv)
+    meta = build.export_model(cfg, variables, fv.format, shapes, fv.out, source, dynamic=dynamic,
+                              iree_target_cpu=fv.iree_target_cpu)
+    dims = ", ".join(str(d) for d in meta["inputs"]["rgb"]["shape"][:3])
+    print(f"tofjax export: {fv.format} rgb ({dims}, 3) from {source['kind']} -> {fv.out} "
+          f"({meta['bytes'] / 2**20:.1f} MiB), {exported.metadata_path(fv.out)}")
+    return 0

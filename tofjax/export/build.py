@@ -1,0 +1,226 @@
+"""Turn ToFormer with its weights into a StableHLO, ONNX or IREE artifact (see `tofjax.export`).
+
+All three start from the same jax function, `serving_function`: `model.apply` in eval mode
+with the variables closed over, so that they become constants of the exported program.
+
+  stablehlo  jax.export for cpu, cuda and tpu; batch, height and width symbolic by default
+             (height = 16 h, width = 16 w: the model needs multiples of 16), points optionally
+             (constrained to N >= knn_k, the top-k's size).
+  onnx       jax2onnx from the same function, static shapes, standard ONNX domain only.
+  iree       the cpu StableHLO module at static shapes, compiled by iree-compile for llvm-cpu.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from importlib import metadata as package_metadata
+from typing import Callable, Iterable
+
+import numpy as np
+
+from tofjax.export import FORMATS, INPUT_NAMES, OUTPUT_NAME, metadata_path, require
+
+STABLEHLO_PLATFORMS = ("cpu", "cuda", "tpu")
+SYMBOLIC_DIMS = ("batch", "size", "points")  # what `dynamic` may name
+DEFAULT_DYNAMIC = ("batch", "size")
+STANDARD_ONNX_DOMAINS = ("", "ai.onnx")
+
+
+@dataclasses.dataclass(frozen=True)
+class Shapes:
+    """The input sizes an artifact is exported for (the example sizes when some are symbolic)."""
+    batch: int
+    height: int
+    width: int
+    points: int
+
+
+def check_shapes(shapes: Shapes, knn_k: int) -> None:
+    """ValueError (one line) for sizes the model cannot take."""
+    for name in ("batch", "height", "width", "points"):
+        if getattr(shapes, name) < 1:
+            raise ValueError(f"--{name} {getattr(shapes, name)}: must be positive")
+    if shapes.height % 16 or shapes.width % 16:
+        raise ValueError(f"--height {shapes.height} --width {shapes.width}: both must be divisible by 16 "
+                         "(four stride-2 stages); pad or crop, e.g. 240x320, 480x640")
+    if shapes.points < knn_k:
+        raise ValueError(f"--points {shapes.points}: need at least knn_k={knn_k} points (pad with "
+                         "point_mask False)")
+
+
+def serving_function(cfg, variables) -> Callable:
+    """(rgb, sparse_depth, points, point_mask) -> pred: ToFormer(cfg) in eval mode with
+    `variables` ({"params", "batch_stats"}) baked in as constants."""
+    import jax
+
+    from tofjax.models.toformer import ToFormer
+
+    model = ToFormer(cfg)
+    # Host numpy copies: a sharded or donated device array would carry its placement along.
+    constants = jax.tree.map(np.asarray, jax.device_get(variables))
+
+    def toformer(rgb, sparse_depth, points, point_mask):
+        batch = {"rgb": rgb, "sparse_depth": sparse_depth, "points": points, "point_mask": point_mask}
+        return model.apply(constants, batch, train=False)["pred"]
+
+    return toformer
+
+
+def input_specs(shapes: Shapes, dynamic: Iterable[str] = (), knn_k: int = 20) -> list:
+    """jax.ShapeDtypeStructs of the four inputs; the dims named in `dynamic` (SYMBOLIC_DIMS)
+    symbolic: b, 16*h, 16*w and n >= knn_k."""
+    import jax
+    import jax.numpy as jnp
+    from jax import export
+
+    dynamic = set(dynamic)
+    unknown = dynamic - set(SYMBOLIC_DIMS)
+    if unknown:
+        raise ValueError(f"--dynamic {','.join(sorted(unknown))}: unknown (use any of {','.join(SYMBOLIC_DIMS)})")
+    dims = [("b" if "batch" in dynamic else str(shapes.batch)),
+            ("16*h" if "size" in dynamic else str(shapes.height)),
+            ("16*w" if "size" in dynamic else str(shapes.width)),
+            ("n" if "points" in dynamic else str(shapes.points))]
+    constraints = [f"n >= {knn_k}"] if "points" in dynamic else []
+    b, h, w, n = export.symbolic_shape(", ".join(dims), constraints=constraints)
+    return [jax.ShapeDtypeStruct((b, h, w, 3), jnp.float32), jax.ShapeDtypeStruct((b, h, w, 1), jnp.float32),
+            jax.ShapeDtypeStruct((b, n, 8), jnp.float32), jax.ShapeDtypeStruct((b, n), jnp.bool_)]
+
+
+def _shape_record(specs: list, out_spec) -> dict:
+    def record(spec):
+        return {"shape": [d if isinstance(d, int) else str(d) for d in spec.shape], "dtype": str(spec.dtype)}
+
+    return {"inputs": {name: record(s) for name, s in zip(INPUT_NAMES, specs)},
+            "outputs": {OUTPUT_NAME: record(out_spec)}}
+
+
+def stablehlo_artifact(fn: Callable, shapes: Shapes, dynamic: Iterable[str], knn_k: int) -> tuple[bytes, dict]:
+    """-> (jax.export serialization, metadata fields)."""
+    import jax
+    from jax import export
+
+    require("flatbuffers")
+    specs = input_specs(shapes, dynamic, knn_k)
+    exported = export.export(jax.jit(fn), platforms=STABLEHLO_PLATFORMS)(*specs)
+    info = _shape_record(specs, exported.out_avals[0])
+    info["stablehlo"] = {"platforms": list(exported.platforms), "dynamic": sorted(set(dynamic)),
+                         "calling_convention_version": exported.calling_convention_version}
+    return bytes(exported.serialize()), info
+
+
+def onnx_artifact(fn: Callable, shapes: Shapes) -> tuple[bytes, dict]:
+    """-> (ONNX model bytes, metadata fields with the op types). ValueError if the graph has an
+    op outside the standard ONNX domain (the point of this export is to need no custom op)."""
+    require("onnx")
+    jax2onnx = require("jax2onnx")
+    specs = input_specs(shapes)
+    model = jax2onnx.to_onnx(fn, specs, model_name="toformer", input_names=list(INPUT_NAMES),
+                             output_names=[OUTPUT_NAME], return_mode="proto")
+    op_types = sorted(_onnx_op_types(model))
+    custom = sorted(f"{d}::{op}" for d, op in op_types if d not in STANDARD_ONNX_DOMAINS)
+    if custom or model.functions:
+        raise ValueError(f"jax2onnx produced ops outside the standard ONNX domain: "
+                         f"{', '.join(custom or [f.name for f in model.functions])}")
+    info = _shape_record(specs, specs[1])  # pred has sparse_depth's shape
+    info["onnx"] = {"opset": max(o.version for o in model.opset_import if o.domain in STANDARD_ONNX_DOMAINS),
+                    "op_types": [op for _, op in op_types], "nodes": len(model.graph.node),
+                    "jax2onnx": _version("jax2onnx"), "onnx": _version("onnx")}
+    return model.SerializeToString(), info
+
+
+def _onnx_op_types(model) -> set[tuple[str, str]]:
+    """(domain, op_type) of every node, subgraphs (If / Loop bodies) included."""
+    found, graphs = set(), [model.graph]
+    while graphs:
+        graph = graphs.pop()
+        for node in graph.node:
+            found.add((node.domain, node.op_type))
+            for attribute in node.attribute:
+                graphs.extend([attribute.g] if attribute.HasField("g") else [])
+                graphs.extend(attribute.graphs)
+    return found
+
+
+def iree_artifact(fn: Callable, shapes: Shapes, target_cpu: str = "host") -> tuple[bytes, dict]:
+    """-> (IREE VM flatbuffer for llvm-cpu, metadata fields). `target_cpu` is iree-compile's
+    --iree-llvmcpu-target-cpu: "host" (this machine's CPU) or an LLVM CPU name."""
+    import jax
+    from jax import export
+
+    compiler = require("iree.compiler")
+    specs = input_specs(shapes)
+    # Static shapes and one platform: the module then has no shape assertions or platform
+    # argument, only plain StableHLO for iree-compile.
+    module = export.export(jax.jit(fn), platforms=("cpu",))(*specs).mlir_module()
+    try:
+        vmfb = compiler.compile_str(module, target_backends=["llvm-cpu"], input_type="stablehlo",
+                                    extra_args=[f"--iree-llvmcpu-target-cpu={target_cpu}"])
+    except compiler.CompilerToolError as e:
+        errors = [line.strip() for line in str(e).splitlines() if "error:" in line]
+        raise ValueError(f"iree-compile failed: {errors[0] if errors else str(e).splitlines()[0]}") from None
+    info = _shape_record(specs, specs[1])
+    info["iree"] = {"target_backend": "llvm-cpu", "target_cpu": target_cpu, "driver": "local-task",
+                    "iree_base_compiler": _version("iree-base-compiler")}
+    return bytes(vmfb), info
+
+
+def _version(distribution: str) -> str | None:
+    try:
+        return package_metadata.version(distribution)
+    except package_metadata.PackageNotFoundError:
+        return None
+
+
+def write_artifact(out: str, data: bytes, meta: dict) -> None:
+    """Write `out` and `out.json` through temporary files renamed into place, so that a failed
+    export leaves neither a partial file nor a JSON describing another artifact."""
+    folder = os.path.dirname(os.path.abspath(out))
+    os.makedirs(folder, exist_ok=True)
+    staged = []
+    try:
+        for path, payload in ((out, data), (metadata_path(out), json.dumps(meta, indent=2).encode() + b"\n")):
+            tmp = f"{path}.tmp-{os.getpid()}"
+            staged.append(tmp)
+            with open(tmp, "wb") as f:
+                f.write(payload)
+        os.replace(staged[0], out)
+        os.replace(staged[1], metadata_path(out))
+    finally:
+        for tmp in staged:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+
+
+def export_model(cfg, variables, fmt: str, shapes: Shapes, out: str, source: dict,
+                 dynamic: Iterable[str] = DEFAULT_DYNAMIC, iree_target_cpu: str = "host") -> dict:
+    """Export ToFormer(cfg) with `variables` to `out` (+ `out.json`) -> the metadata written.
+
+    fmt: one of FORMATS. dynamic: symbolic dims (SYMBOLIC_DIMS), StableHLO only. source: where
+    the weights came from, recorded as is (e.g. {"kind": "workdir", "path": ..., "step": ...}).
+    """
+    import jax
+
+    import tofjax
+
+    if fmt not in FORMATS:
+        raise ValueError(f"--format {fmt!r}: unknown (use {', '.join(FORMATS)})")
+    dynamic = tuple(dynamic) if fmt == "stablehlo" else ()
+    check_shapes(shapes, cfg.knn_k)
+    if "points" in dynamic and cfg.knn_block_size:
+        raise ValueError("--dynamic points needs model.knn_block_size=0 (blocked kNN slices by N)")
+    fn = serving_function(cfg, variables)
+    if fmt == "stablehlo":
+        data, info = stablehlo_artifact(fn, shapes, dynamic, cfg.knn_k)
+    elif fmt == "onnx":
+        data, info = onnx_artifact(fn, shapes)
+    else:
+        data, info = iree_artifact(fn, shapes, iree_target_cpu)
+    meta = {"format": fmt, "artifact": os.path.basename(out), "bytes": len(data),
+            "exported_for": dataclasses.asdict(shapes), **info, "source": source,
+            "tofjax_version": tofjax.__version__, "jax_version": jax.__version__,
+            "model_config": cfg.to_dict()}
+    write_artifact(out, data, meta)
+    return meta
