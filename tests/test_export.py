@@ -53,8 +53,8 @@ def _inputs(batch) -> list[np.ndarray]:
 def jit_pred(golden):
     """batch -> pred of jit(model.apply) with the golden weights baked in as constants, as they
     are in the artifacts; one compile per batch size. (Passed as arguments instead, XLA folds
-    them differently and one float32 kNN tie at the k-th place flips on this fixture: pred then
-    moves by 1.8e-4, the size of tie flips in the parity README section.)"""
+    them differently: pred_init moves by 2e-6 and pred by 1.8e-4 on this fixture, where DySPN's
+    float16 rounding of offsets and affinities flips a few values.)"""
     import jax
 
     from tofjax.export.build import serving_function
@@ -179,7 +179,8 @@ def test_bad_requests_are_one_line_errors(tmp_path, capsys, monkeypatch):
 
 
 def test_workdir_checkpoint_export(tmp_path, capsys):
-    """A converted workdir exports from its step; a step it lacks is a one-line error."""
+    """A converted workdir exports from its step; a step it lacks is a one-line error. The
+    artifact, exported at 32x48, runs at 48x32 too (symbolic size) and equals jit there."""
     _extra("flatbuffers")
     from tofjax import export
     from tofjax.commands.convert import main as convert
@@ -197,3 +198,15 @@ def test_workdir_checkpoint_export(tmp_path, capsys):
     meta = export.read_metadata(out)
     assert meta["source"] == {"kind": "workdir", "path": os.path.abspath(workdir), "checkpoint": "best", "step": 0}
     assert meta["exported_for"] == {"batch": 1, "height": 32, "width": 48, "points": 64}
+    import jax
+
+    from tofjax.evaluate import load_checkpoint
+    from tofjax.export.build import serving_function
+    from tofjax.models.toformer import example_batch
+    from tofjax.train import model_config_from
+
+    config, _, variables, _ = load_checkpoint(workdir, "best")
+    args = _inputs(example_batch(1, 48, 32, 64, seed=2))
+    want = np.asarray(jax.jit(serving_function(model_config_from(config), variables))(*args))
+    got = export.load(out)(*args)
+    assert got.shape == (1, 48, 32, 1) and np.abs(got - want).max() <= 1e-5
