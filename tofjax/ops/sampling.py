@@ -136,8 +136,12 @@ def deformable_propagation(depth: jax.Array, offsets: jax.Array, affinity: jax.A
     """
     _, h, w, _ = depth.shape
     base_r, base_c = _kernel_grid(h, w, depth.dtype)
-    rows = base_r[None] + offsets[..., 0::2]
-    cols = base_c[None] + offsets[..., 1::2]
+    # (dy, dx) pairs by a reshape rather than stride-2 slices: same values, and IREE's llvm-cpu
+    # backend materialises a strided slice of the float16-rounded offsets as a whole-image stack
+    # buffer (over its 32 KiB limit at any useful size).
+    pairs = offsets.reshape(offsets.shape[:-1] + (9, 2))
+    rows = base_r[None] + pairs[..., 0]
+    cols = base_c[None] + pairs[..., 1]
     corners, weights = gather_corners(depth[:, :, :, None, :], rows[:, :, :, None],
                                       cols[:, :, :, None])      # (B, H, W, 1, 9, 4, 1)
     return weighted_sum(affinity[:, :, :, None, :, None] * weights, corners, 2)[:, :, :, 0]
