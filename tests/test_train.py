@@ -158,8 +158,11 @@ def test_first_step_says_it_compiles_and_quiets_the_xla_alarm(tmp_path, capsys, 
     _train(tmp_path, 2)
     err = capsys.readouterr().err
     assert err.count("tofjax: compiling the train step") == 1 and "for next time" in err
-    # XLA's C++ log muted to FATAL while compiling only, then back to the environment's level.
-    assert levels == [3, int(os.environ.get("TF_CPP_MIN_LOG_LEVEL", "0") or 0)]
+    assert err.count("tofjax: compiling the model's initialisation") == 1
+    # XLA's C++ log muted to FATAL while compiling only (init, then the first step), then back
+    # to the environment's level each time.
+    env_level = int(os.environ.get("TF_CPP_MIN_LOG_LEVEL", "0") or 0)
+    assert levels == [3, env_level, 3, env_level]
 
 
 def test_compilation_cache_is_on_by_default(tmp_path):

@@ -280,7 +280,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
         log.info("resumed %s at step %d", workdir, start)
     else:
         data_it = iter(train_ds)
-        state = parallel.replicate(create_train_state(init_key, config, model, spe), mesh)
+        with compiling("the model's initialisation"):
+            state = parallel.replicate(create_train_state(init_key, config, model, spe), mesh)
     p_train = make_train_step(model, config, spe, mesh)
     evaluator = Evaluator(config, model, mesh, loader_fn) if config.eval_every_epochs > 0 else None
     ckpt_every = config.checkpoint_every_steps if config.checkpoint_every_steps > 0 else spe
