@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from tofjax.data import make_data
+from tofjax.commands import make_data
 from tofjax.data.pipeline import make_loader
 from tofjax.data.slam_sim import simulate_visual_points
 from tofjax.data.synthetic import SCENE_KINDS, camera_trajectory, intrinsics_for_size, make_scene, render_frame
