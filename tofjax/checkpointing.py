@@ -219,6 +219,16 @@ def restore_variables(workdir: str, step: int, target: dict) -> dict:
         item_names=("state",), item_handlers={"state": ocp.PyTreeCheckpointHandler()})
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
     try:
+        # A partial restore pads or truncates an array to the target's shape without a word:
+        # the saved shapes are compared first.
+        saved = manager.item_metadata(step)["state"].tree
+        for path, want in jax.tree_util.tree_leaves_with_path(abstract):
+            have = saved
+            for key in path:
+                have = have[key.key]
+            if tuple(have.shape) != tuple(want.shape):
+                raise ValueError(f"{jax.tree_util.keystr(path)} has shape {tuple(have.shape)}, "
+                                 f"the model expects {tuple(want.shape)}")
         restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
             item=abstract, restore_args=ocp.checkpoint_utils.construct_restore_args(abstract),
             partial_restore=True)))
