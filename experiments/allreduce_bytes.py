@@ -39,15 +39,21 @@ def main() -> None:
     shaped = lambda t, s: jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=s), t)
     hlo = step.lower(shaped(state, rep), shaped(batch, bsh), jax.ShapeDtypeStruct((3,), np.float32, sharding=rep),
                      jax.random.PRNGKey(0)).compile().as_text()
-    total, count = 0, 0
+    total, count, sizes = 0, 0, []
     for line in hlo.splitlines():
         m = re.search(r"= (\(.*?\)|\S+) all-reduce(?:-start)?\(", line)
         if not m:
             continue
+        nbytes = 0
         for dtype, dims in re.findall(r"(\w+)\[([\d,]*)\]", m.group(1)):
             size = int(np.prod([int(d) for d in dims.split(",") if d])) if dims else 1
-            total += size * BYTES.get(dtype, 4)
+            nbytes += size * BYTES.get(dtype, 4)
+        total += nbytes
         count += 1
+        sizes.append((nbytes, m.group(1)[:120], re.search(r'op_name="([^"]*)"', line)))
+    sizes.sort(key=lambda t: -t[0])
+    for nbytes, shape, op in sizes[:8]:  # the largest, with the jax operation they come from
+        print(f"  {nbytes / 2**20:8.2f} MiB  {shape}  {op.group(1)[-110:] if op else ''}")
     params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
     print(f"{n} devices: {count} all-reduces, {total / 2**20:.1f} MiB per step "
           f"(parameters: {params:,} = {params * 4 / 2**20:.1f} MiB of float32 gradients)")

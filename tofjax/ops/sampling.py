@@ -32,9 +32,12 @@ def gather_corners(images: jax.Array, rows: jax.Array, cols: jax.Array
     Each corner contributes only when it lies inside the image (the rule of torchvision's
     deform_conv2d and of DCNv4), so a sample half a pixel past the border gets half the border
     value: corners are read from the zero-padded `corner_table`, one gather of a whole 2x2
-    neighbourhood per sample, from one flat table of every image and group. XLA:CPU runs a
-    gather, and in the backward pass its scatter-add, row by row: one 4C-wide row instead of
-    four C-wide ones, and no batch dimensions, is what makes the pair cheap.
+    neighbourhood per sample. XLA:CPU runs a gather, and in the backward pass its scatter-add,
+    row by row: one 4C-wide row instead of four C-wide ones is what makes the pair cheap. Each
+    image's samples are gathered from that image's own flat table (a gather batched over N):
+    one table of every image would hide from XLA's partitioner that a data-parallel device
+    only reads its own images, and the backward scatter-add would then be all-reduced over the
+    devices, a whole feature map per step (6.4 MiB at 48x64, batch 4; 100x at 480x640).
 
     Args:
       images: (N, H, W, G, C).
@@ -45,17 +48,16 @@ def gather_corners(images: jax.Array, rows: jax.Array, cols: jax.Array
       sum_q weights[..., q] * corners[..., q, :].
     """
     n, h, w, g, c = images.shape
-    table = corner_table(images).reshape(n * (h + 1) * (w + 1) * g, 4, c)
+    table = corner_table(images).reshape(n, (h + 1) * (w + 1) * g, 4, c)
     r0 = jnp.floor(rows)
     c0 = jnp.floor(cols)
     fr, fc = rows - r0, cols - c0
     r0, c0 = r0.astype(jnp.int32), c0.astype(jnp.int32)
     # A cell whose four corners are all outside reads nothing (weight 0, any valid row).
     touches = (r0 >= -1) & (r0 < h) & (c0 >= -1) & (c0 < w)
-    image_id = jax.lax.broadcasted_iota(jnp.int32, rows.shape, 0)
     group_id = jax.lax.broadcasted_iota(jnp.int32, rows.shape, 3)
-    flat = ((image_id * (h + 1) + (r0 + 1)) * (w + 1) + (c0 + 1)) * g + group_id
-    corners = table[jnp.where(touches, flat, 0)]
+    flat = ((r0 + 1) * (w + 1) + (c0 + 1)) * g + group_id  # within the sample's own image
+    corners = jax.vmap(lambda t, i: t[i])(table, jnp.where(touches, flat, 0))
     weights = jnp.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc], axis=-1)
     return corners, jnp.where(touches[..., None], weights, 0.0)
 
