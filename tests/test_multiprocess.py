@@ -84,7 +84,11 @@ def test_two_processes_equal_one_and_resume_in_one(tiny_dataset, tmp_path):
     va, vb = _validation(one), _validation(two)
     assert sorted(va) == sorted(vb) and va
     for name in va:
-        assert vb[name] == pytest.approx(va[name], rel=1e-5, abs=1e-7), (name, va, vb)
+        # iRMSE / iMAE average 1/pred: at 4 steps of training some predictions are near 0 m and
+        # their inverses dominate, so float32 summation order (each layout compiles its own
+        # program) shows at 4e-5 there, while RMSE agrees to every digit.
+        rel = 2e-4 if name in ("irmse", "imae") else 1e-5
+        assert vb[name] == pytest.approx(va[name], rel=rel, abs=1e-7), (name, va, vb)
 
     # The 2-process checkpoint of step 2, resumed by one process with 4 devices.
     resumed = tmp_path / "resumed"
