@@ -1,0 +1,1 @@
+"""Occupancy mapping from depth maps with poses (OctoMap semantics on a dense grid), and planning on the maps."""
