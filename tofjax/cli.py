@@ -22,6 +22,7 @@ COMMANDS = {
     "predict": ("tofjax.commands.predict", "complete one RGB + sparse depth pair, or folders of them"),
     "convert": ("tofjax.commands.convert", "turn a reference torch checkpoint into an orbax checkpoint"),
     "export": ("tofjax.commands.export", "the network with its weights as StableHLO, ONNX or IREE"),
+    "map": ("tofjax.commands.map", "occupancy map of a sequence with poses from ToF, GT or completed depth"),
     "bench": ("tofjax.bench", "parameters, FLOPs, compile time, latency and memory"),
     "demo": ("tofjax.demo", "synthetic data -> short training -> evaluation report"),
 }

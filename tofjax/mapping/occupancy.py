@@ -175,47 +175,51 @@ def ray_voxels(origin, ends, spec: GridSpec, num_steps: int):
     """
     inv = jnp.float32(1.0 / spec.voxel)
     res = jnp.float32(spec.voxel)
+    big = jnp.float32(np.finfo(np.float32).max)
     o = jnp.asarray(origin, jnp.float32)
     e = jnp.asarray(ends, jnp.float32)
     key0 = jnp.floor(o * inv).astype(jnp.int32)                       # (3,)
-    key_end = jnp.floor(e * inv).astype(jnp.int32)                    # (R,3)
-    diff = e - o
-    length = jnp.linalg.norm(diff, axis=-1)                           # (R,)
-    d = diff / jnp.maximum(length, 1e-30)[:, None]
-    step = jnp.sign(d).astype(jnp.int32)
-    big = jnp.float32(np.finfo(np.float32).max)
-    safe_d = jnp.where(step != 0, d, 1.0)
-    border = (key0.astype(jnp.float32) + 0.5) * res + step.astype(jnp.float32) * (0.5 * res)
-    t_max = jnp.where(step != 0, (border - o) / safe_d, big)
-    t_delta = jnp.where(step != 0, res / jnp.abs(safe_d), big)
-    key = jnp.broadcast_to(key0, e.shape)
-    same = jnp.all(key_end == key0, axis=-1)
-
-    lo = jnp.asarray(spec.origin_key, jnp.int32)
-    shape = jnp.asarray(spec.shape, jnp.int32)
-    strides = jnp.asarray([spec.shape[1] * spec.shape[2], spec.shape[2], 1], jnp.int32)
+    diff = [e[:, a] - o[a] for a in range(3)]                         # per-axis (R,) vectors: XLA:CPU
+    length = jnp.sqrt(diff[0] ** 2 + diff[1] ** 2 + diff[2] ** 2)     # is slow on trailing axes of 3
+    scale = 1.0 / jnp.maximum(length, 1e-30)
+    key_end, step, t_max, t_delta = [], [], [], []
+    for a in range(3):
+        d = diff[a] * scale
+        st = jnp.sign(d).astype(jnp.int32)
+        safe = jnp.where(st != 0, d, 1.0)
+        border = (key0[a].astype(jnp.float32) + 0.5) * res + st.astype(jnp.float32) * (0.5 * res)
+        key_end.append(jnp.floor(e[:, a] * inv).astype(jnp.int32))
+        step.append(st)
+        t_max.append(jnp.where(st != 0, (border - o[a]) / safe, big))
+        t_delta.append(jnp.where(st != 0, res / jnp.abs(safe), big))
+    same = (key_end[0] == key0[0]) & (key_end[1] == key0[1]) & (key_end[2] == key0[2])
+    shape, lo = spec.shape, spec.origin_key
 
     def flat(k, ok):
-        g = k - lo
-        inside = jnp.all((g >= 0) & (g < shape), axis=-1)
-        return jnp.where(ok & inside, jnp.sum(g * strides, axis=-1), spec.size).astype(jnp.int32)
+        g = [k[a] - lo[a] for a in range(3)]
+        inside = ok
+        for a in range(3):
+            inside = inside & (g[a] >= 0) & (g[a] < shape[a])
+        return jnp.where(inside, (g[0] * shape[1] + g[1]) * shape[2] + g[2], spec.size).astype(jnp.int32)
 
+    key = [jnp.broadcast_to(key0[a], e.shape[:1]) for a in range(3)]
     first = flat(key, ~same)
 
     def body(carry, _):
-        key, t_max, done = carry
+        kx, ky, kz, tx, ty, tz, done = carry
         # OctoMap's choice of axis: strict comparisons, ties go to the later axis.
-        dim = jnp.where(t_max[:, 0] < t_max[:, 1], jnp.where(t_max[:, 0] < t_max[:, 2], 0, 2),
-                        jnp.where(t_max[:, 1] < t_max[:, 2], 1, 2))
-        onehot = jax.nn.one_hot(dim, 3, dtype=jnp.int32)
-        key = key + onehot * step
-        t_max = jnp.where(onehot > 0, t_max + t_delta, t_max)
-        reached = jnp.all(key == key_end, axis=-1) | (jnp.min(t_max, axis=-1) > length)
+        mx = (tx < ty) & (tx < tz)
+        my = ~mx & (ty < tz)
+        mz = ~mx & ~my
+        kx, ky, kz = kx + jnp.where(mx, step[0], 0), ky + jnp.where(my, step[1], 0), kz + jnp.where(mz, step[2], 0)
+        tx, ty, tz = tx + jnp.where(mx, t_delta[0], 0.0), ty + jnp.where(my, t_delta[1], 0.0), \
+            tz + jnp.where(mz, t_delta[2], 0.0)
+        reached = ((kx == key_end[0]) & (ky == key_end[1]) & (kz == key_end[2])) | \
+            (jnp.minimum(jnp.minimum(tx, ty), tz) > length)
         emit = ~done & ~reached
-        done = done | reached
-        return (key, t_max, done), flat(key, emit)
+        return (kx, ky, kz, tx, ty, tz, done | reached), flat((kx, ky, kz), emit)
 
-    _, rest = jax.lax.scan(body, (key, t_max, same), None, length=num_steps - 1)
+    _, rest = jax.lax.scan(body, (*key, *t_max, same), None, length=num_steps - 1)
     return jnp.concatenate([first[None], rest], axis=0)
 
 
@@ -236,9 +240,10 @@ def scan_codes(origin, points, valid, spec: GridSpec, params: MapParams):
     free_idx = jnp.where(valid[None, :], free_idx, spec.size)
     hit_idx = ray_voxels_endpoint(p, spec)
     hit_idx = jnp.where(valid & inside, hit_idx, spec.size)
+    # Two scatters of one value each, the hits last: "set" is "max" here, and faster on CPU.
     codes = jnp.zeros(spec.size, jnp.uint8)
-    codes = codes.at[free_idx.reshape(-1)].max(jnp.uint8(FREE), mode="drop")
-    return codes.at[hit_idx].max(jnp.uint8(OCCUPIED), mode="drop")
+    codes = codes.at[free_idx.reshape(-1)].set(jnp.uint8(FREE), mode="drop")
+    return codes.at[hit_idx].set(jnp.uint8(OCCUPIED), mode="drop")
 
 
 def ray_voxels_endpoint(points, spec: GridSpec):
