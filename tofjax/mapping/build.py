@@ -50,12 +50,13 @@ def bounds_for_frames(frames, params: occ.MapParams, voxel: float, margin: float
 
 
 def build_map(frames, spec: occ.GridSpec, params: occ.MapParams, progress=None) -> occ.OccupancyGrid:
-    """Insert the frames in order (one compile per depth-map size)."""
+    """Insert the frames in order (one compile per depth-map size), camera centres' voxels from the
+    host (`occupancy.origin_voxel_key`)."""
     insert = occ.make_inserter(spec, params)
     grid = occ.empty_grid(spec)
     for f in frames:
         grid = insert(grid, np.asarray(f["depth"], np.float32), np.asarray(f["K"], np.float32),
-                      np.asarray(f["pose"], np.float32))
+                      np.asarray(f["pose"], np.float32), origin_key=occ.origin_voxel_key(f["pose"], spec.voxel))
         if progress is not None:
             progress.update(1)
     return grid

@@ -164,21 +164,42 @@ def depth_rays(depth, K, cam_to_world, stride: int):
     return pose[:3, 3], points, valid.reshape(-1)
 
 
-def ray_voxels(origin, ends, spec: GridSpec, num_steps: int):
+def voxel_keys(x, voxel: float):
+    """floor(x / voxel) as int32 for float32 coordinates x (any shape), metres.
+
+    x * (1 / voxel) alone rounds: float32(-0.3) * 10 gives -3.0, but the float32 -0.3 is
+    -0.30000001 and lies in voxel -4 (OctoMap, computing in double, says so too). One comparison
+    with the voxel's lower face in each direction puts such coordinates back in their voxel.
+    """
+    x = jnp.asarray(x, jnp.float32)
+    res = jnp.float32(voxel)
+    k = jnp.floor(x * jnp.float32(1.0 / voxel))
+    k = jnp.where(k * res > x, k - 1, jnp.where((k + 1) * res <= x, k + 1, k))
+    return k.astype(jnp.int32)
+
+
+def origin_voxel_key(cam_to_world, voxel: float) -> np.ndarray:
+    """(3,) int32 key of the camera centre of a (4,4) pose, computed on the host in float64 from the
+    float32 centre the kernels see: exact where float32 cannot tell (a centre at z = -0.3 m)."""
+    c = np.asarray(np.asarray(cam_to_world)[:3, 3], np.float32).astype(np.float64)
+    return np.floor(c / voxel).astype(np.int32)
+
+
+def ray_voxels(origin, ends, spec: GridSpec, num_steps: int, origin_key=None):
     """Voxels crossed by the segments origin -> ends[i], OctoMap's computeRayKeys, vectorised.
 
     origin: (3,) metres; ends: (R,3) metres. Returns flat grid indices (num_steps, R) int32, one voxel
     per DDA step: the origin's voxel first, the end voxel never; `spec.size` (an out-of-range
     index, dropped by scatters with mode="drop") where a step has no voxel, the voxel lies outside
     the grid, or the segment starts and ends in one voxel. A segment needs at most
-    max_ray_steps() steps; later voxels are cut off.
+    max_ray_steps() steps; later voxels are cut off. origin_key: (3,) int32 key of the origin
+    when known more exactly than float32 can compute it (`origin_voxel_key`).
     """
-    inv = jnp.float32(1.0 / spec.voxel)
     res = jnp.float32(spec.voxel)
     big = jnp.float32(np.finfo(np.float32).max)
     o = jnp.asarray(origin, jnp.float32)
     e = jnp.asarray(ends, jnp.float32)
-    key0 = jnp.floor(o * inv).astype(jnp.int32)                       # (3,)
+    key0 = voxel_keys(o, spec.voxel) if origin_key is None else jnp.asarray(origin_key, jnp.int32)
     diff = [e[:, a] - o[a] for a in range(3)]                         # per-axis (R,) vectors: XLA:CPU
     length = jnp.sqrt(diff[0] ** 2 + diff[1] ** 2 + diff[2] ** 2)     # is slow on trailing axes of 3
     scale = 1.0 / jnp.maximum(length, 1e-30)
@@ -188,7 +209,7 @@ def ray_voxels(origin, ends, spec: GridSpec, num_steps: int):
         st = jnp.sign(d).astype(jnp.int32)
         safe = jnp.where(st != 0, d, 1.0)
         border = (key0[a].astype(jnp.float32) + 0.5) * res + st.astype(jnp.float32) * (0.5 * res)
-        key_end.append(jnp.floor(e[:, a] * inv).astype(jnp.int32))
+        key_end.append(voxel_keys(e[:, a], spec.voxel))
         step.append(st)
         t_max.append(jnp.where(st != 0, (border - o[a]) / safe, big))
         t_delta.append(jnp.where(st != 0, res / jnp.abs(safe), big))
@@ -223,7 +244,7 @@ def ray_voxels(origin, ends, spec: GridSpec, num_steps: int):
     return jnp.concatenate([first[None], rest], axis=0)
 
 
-def scan_codes(origin, points, valid, spec: GridSpec, params: MapParams):
+def scan_codes(origin, points, valid, spec: GridSpec, params: MapParams, origin_key=None):
     """Per-voxel update of one scan: (nx*ny*nz,) uint8, UNSEEN / FREE / OCCUPIED (occupied wins).
 
     origin (3,), points (R,3) metres, valid (R,) bool. Points beyond max_range from the origin give
@@ -236,7 +257,7 @@ def scan_codes(origin, points, valid, spec: GridSpec, params: MapParams):
     inside = dist <= params.max_range
     cut = o + diff * (params.max_range / jnp.maximum(dist, 1e-30))[:, None]
     ends = jnp.where(inside[:, None], p, cut)
-    free_idx = ray_voxels(o, ends, spec, max_ray_steps(spec, params))
+    free_idx = ray_voxels(o, ends, spec, max_ray_steps(spec, params), origin_key)
     free_idx = jnp.where(valid[None, :], free_idx, spec.size)
     hit_idx = ray_voxels_endpoint(p, spec)
     hit_idx = jnp.where(valid & inside, hit_idx, spec.size)
@@ -248,8 +269,7 @@ def scan_codes(origin, points, valid, spec: GridSpec, params: MapParams):
 
 def ray_voxels_endpoint(points, spec: GridSpec):
     """(R,) flat grid index of the voxel holding each point (R,3) metres; spec.size outside."""
-    k = jnp.floor(jnp.asarray(points, jnp.float32) * jnp.float32(1.0 / spec.voxel)).astype(jnp.int32)
-    g = k - jnp.asarray(spec.origin_key, jnp.int32)
+    g = voxel_keys(points, spec.voxel) - jnp.asarray(spec.origin_key, jnp.int32)
     inside = jnp.all((g >= 0) & (g < jnp.asarray(spec.shape, jnp.int32)), axis=-1)
     flat = (g[:, 0] * spec.shape[1] + g[:, 1]) * spec.shape[2] + g[:, 2]
     return jnp.where(inside, flat, spec.size).astype(jnp.int32)
@@ -266,16 +286,19 @@ def apply_codes(grid: OccupancyGrid, codes, params: MapParams) -> OccupancyGrid:
     return OccupancyGrid(log_odds, grid.observed | touched)
 
 
-def insert_points(grid: OccupancyGrid, origin, points, valid, spec: GridSpec, params: MapParams) -> OccupancyGrid:
+def insert_points(grid: OccupancyGrid, origin, points, valid, spec: GridSpec, params: MapParams,
+                  origin_key=None) -> OccupancyGrid:
     """One scan of world-frame points (R,3) metres seen from origin (3,) into the grid."""
-    return apply_codes(grid, scan_codes(origin, points, valid, spec, params), params)
+    return apply_codes(grid, scan_codes(origin, points, valid, spec, params, origin_key), params)
 
 
-def insert_depth(grid: OccupancyGrid, depth, K, cam_to_world, spec: GridSpec, params: MapParams) -> OccupancyGrid:
+def insert_depth(grid: OccupancyGrid, depth, K, cam_to_world, spec: GridSpec, params: MapParams,
+                 origin_key=None) -> OccupancyGrid:
     """One depth map (H,W) z-depth metres with K (4,) pixels and pose (4,4) camera-to-world into the
-    grid, every params.stride-th pixel. Jit with spec and params static (`make_inserter`)."""
+    grid, every params.stride-th pixel. Jit with spec and params static (`make_inserter`);
+    origin_key: optional (3,) int32 `origin_voxel_key(cam_to_world)`."""
     origin, points, valid = depth_rays(depth, K, cam_to_world, params.stride)
-    return insert_points(grid, origin, points, valid, spec, params)
+    return insert_points(grid, origin, points, valid, spec, params, origin_key)
 
 
 @functools.lru_cache(maxsize=16)
