@@ -3,8 +3,8 @@
 Each frame: take a depth map at the current pose (any `depth_fn`: exact render, simulated ToF,
 a network's completion), insert it into the occupancy grid, collapse the heights within
 `band` of the camera to a plan, inflate its occupied cells by the robot's radius, and check the
-remaining path; if a cell of it is now blocked, replan with A* (unknown = free). Then move `step`
-metres along the path, the camera turned toward a point `lookahead` metres ahead on it.
+remaining path; if a cell of it is now blocked, replan with A* (unknown = free). The robot's own footprint
+(robot_radius around it) counts as free. Then move `step` metres along the path, the camera turned toward a point `lookahead` metres ahead on it.
 Stops at the goal (success), on a collision with the true geometry, when no path is left, or
 after max_frames.
 
@@ -141,6 +141,11 @@ def navigate(scene: Scene, start, goal, cam_height: float, depth_fn, spec: occ.G
         frames = k + 1
         blocked = planning.inflate(views.band_plan(np.asarray(occ.classify(grid, params)), spec, up, lo_h, hi_h),
                                    r_cells)
+        # The robot stands there: its own footprint is free, whatever the map says (noisy depth
+        # puts hits at the camera; without this the robot is walled in by its own sensor).
+        rc = _cell(spec, pos)
+        rr, cc = np.ogrid[:blocked.shape[0], :blocked.shape[1]]
+        blocked &= (rr - rc[0]) ** 2 + (cc - rc[1]) ** 2 > r_cells ** 2
         cells = None if route is None else [_cell(spec, p) for p in route]
         if route is None or planning.path_blocked(cells, blocked) or blocked[_cell(spec, goal)]:
             found = planning.astar(blocked, _cell(spec, pos), _cell(spec, goal))
