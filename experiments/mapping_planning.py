@@ -9,7 +9,8 @@ point 1 m ahead on its path, 0.25 m per frame. Map: 0.1 m voxels, rays cut at 15
 OctoMap's sensor model; plan: heights 0.7-1.3 m, obstacles inflated by a 0.3 m robot radius,
 unknown = free, A* replanned when a cell of the remaining path becomes blocked. Raw ToF:
 `tofjax.data.tof_sim.simulate_tof` (~3 m); completed: the checkpoint's prediction from RGB + that
-ToF; exact: the renderer's depth (0 beyond 40 m). Writes OUT.md (table) and OUT.png (paths).
+ToF (or from ToF&Visual: `simulate_visual_points` keypoints where the ToF has none); exact: the
+renderer's depth (0 beyond 40 m). Writes OUT.md (table) and OUT.png (paths).
 """
 
 from __future__ import annotations
@@ -22,14 +23,16 @@ import time
 
 import numpy as np
 
+from tofjax.data.slam_sim import combine_tof_visual, simulate_visual_points
 from tofjax.data.synthetic import intrinsics_for_size, render_frame
 from tofjax.data.tof_sim import simulate_tof
 from tofjax.mapping import navigate as nav
 from tofjax.mapping import occupancy as occ
 from tofjax.mapping import views
 
-SOURCES = ("tof", "model", "gt")
-LABELS = {"tof": "raw ToF", "model": "completed (model, from ToF)", "gt": "exact depth"}
+SOURCES = ("tof", "model", "model_tv", "gt")
+LABELS = {"tof": "raw ToF", "model": "completed from ToF", "model_tv": "completed from ToF&Visual",
+          "gt": "exact depth"}
 
 
 def model_fn(workdir: str, checkpoint: str):
@@ -74,8 +77,10 @@ def main() -> None:
                 tof = simulate_tof(scene, pose, K, H, W, seed=[k, 1])
                 if src == "tof":
                     return tof, K
-                rgb = render_frame(scene, pose, K, H, W)["rgb"]
-                return predict(rgb, tof, K, [k, 2]), K
+                frame = render_frame(scene, pose, K, H, W)
+                if src == "model_tv":   # visual-SLAM points where the ToF has no return
+                    tof = combine_tof_visual(tof, simulate_visual_points(frame["rgb"], frame["depth"], [k, 3]))
+                return predict(frame["rgb"], tof, K, [k, 2]), K
 
             t0 = time.perf_counter()
             r = nav.navigate(scene, start, goal, cam_h, depth_fn, spec, params, cfg)

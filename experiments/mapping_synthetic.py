@@ -24,8 +24,9 @@ from tofjax.data import make_data
 from tofjax.data.synthetic import make_scene
 from tofjax.mapping import build, score, views
 
-DEPTHS = ("tof", "tof_visual", "model", "gt")
-LABELS = {"tof": "raw ToF", "tof_visual": "ToF&Visual", "model": "completed (model, from ToF)", "gt": "exact depth"}
+DEPTHS = ("tof", "tof_visual", "model", "model_tv", "gt")
+LABELS = {"tof": "raw ToF", "tof_visual": "ToF&Visual", "model": "completed from ToF",
+          "model_tv": "completed from ToF&Visual", "gt": "exact depth"}
 
 
 def main() -> None:
@@ -61,10 +62,11 @@ def main() -> None:
     bins = np.array([0, 1, 2, 3, 4, 5, 6, 8, 10, 12, 15, 20], np.float64)
     for depth in DEPTHS:
         out = os.path.join(args.work, "maps", depth)
-        argv = ["--data", seq, "--depth", depth, "--out", out, "--bounds", bounds, "--stride", str(args.stride),
+        argv = ["--data", seq, "--depth", "model" if depth.startswith("model") else depth, "--out", out, "--bounds", bounds, "--stride", str(args.stride),
                 "--max_range", str(args.max_range), "--progress=false"]
-        if depth == "model":
-            argv += ["--workdir", args.workdir, "--checkpoint", args.checkpoint]
+        if depth.startswith("model"):
+            argv += ["--workdir", args.workdir, "--checkpoint", args.checkpoint,
+                     "--model_input", "tof_visual" if depth == "model_tv" else "tof"]
         assert map_cmd.main(argv) == 0, depth
         grid, spec, params, rest = build.load_grid(os.path.join(out, "grid.npz"))
         if depth == DEPTHS[0]:
@@ -104,7 +106,7 @@ def write_report(args, results, plans, bins, spec, cams, scene, bounds) -> None:
         f"Maps: `tofjax map`, 0.1 m voxels, rays cut at {args.max_range:g} m, stride {args.stride}, OctoMap's "
         f"hit 0.7 / miss 0.4 / clamp 0.12-0.97 / occupied 0.5, one grid for all (bounds {bounds} m, "
         f"{np.prod(spec.shape) / 1e6:.1f} M voxels). Completed depth: checkpoint "
-        f"`{model_map['workdir']}` step {model_map['checkpoint_step']}, from the raw ToF.",
+        f"`{model_map['workdir']}` step {model_map['checkpoint_step']}, from the raw ToF or from ToF&Visual.",
         "",
         "Truth: a voxel is solid if its interior overlaps a box; surface = solid with a non-solid face "
         "neighbour. Precision: mapped-occupied voxels within one voxel (26-neighbourhood) of a solid one; "
@@ -130,6 +132,7 @@ def write_report(args, results, plans, bins, spec, cams, scene, bounds) -> None:
 
     fig = plt.figure(figsize=(15, 8.5))
     ax = fig.add_subplot(2, 3, 1)
+    names = ["truth"] + [d for d in DEPTHS if d != "model_tv"]
     mids = (bins[:-1] + bins[1:]) / 2
     for d in DEPTHS:
         ax.plot(mids, [r["mapped_fraction"] for r in results[d]["by_distance"]], "o-", label=LABELS[d])
@@ -139,7 +142,7 @@ def write_report(args, results, plans, bins, spec, cams, scene, bounds) -> None:
     ax.set_ylim(0, 1)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    for k, name in enumerate(["truth"] + list(DEPTHS)):
+    for k, name in enumerate(names):
         plan, sp = plans[name]
         ax = fig.add_subplot(2, 3, k + 2)
         img = np.full(plan.shape + (3,), 0.6)
