@@ -99,7 +99,7 @@ def _steps(depth, K, pose, spec, params):
                      origin + (points - origin) * (params.max_range / jnp.maximum(dist, 1e-30))[:, None])
     idx = occ.ray_voxels(origin, ends, spec, occ.max_ray_steps(spec, params))
     free = jnp.sum((idx < spec.size) & valid[None])
-    hits = jnp.sum(valid & (dist <= params.max_range) & (occ.ray_voxels_endpoint(points, spec) < spec.size))
+    hits = jnp.sum(valid & (dist <= params.max_range) & (occ.point_voxels(points, spec) < spec.size))
     return free + hits, jnp.sum(valid)
 
 

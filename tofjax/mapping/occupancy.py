@@ -259,7 +259,7 @@ def scan_codes(origin, points, valid, spec: GridSpec, params: MapParams, origin_
     ends = jnp.where(inside[:, None], p, cut)
     free_idx = ray_voxels(o, ends, spec, max_ray_steps(spec, params), origin_key)
     free_idx = jnp.where(valid[None, :], free_idx, spec.size)
-    hit_idx = ray_voxels_endpoint(p, spec)
+    hit_idx = point_voxels(p, spec)
     hit_idx = jnp.where(valid & inside, hit_idx, spec.size)
     # Two scatters of one value each, the hits last: "set" is "max" here, and faster on CPU.
     codes = jnp.zeros(spec.size, jnp.uint8)
@@ -267,7 +267,7 @@ def scan_codes(origin, points, valid, spec: GridSpec, params: MapParams, origin_
     return codes.at[hit_idx].set(jnp.uint8(OCCUPIED), mode="drop")
 
 
-def ray_voxels_endpoint(points, spec: GridSpec):
+def point_voxels(points, spec: GridSpec):
     """(R,) flat grid index of the voxel holding each point (R,3) metres; spec.size outside."""
     g = voxel_keys(points, spec.voxel) - jnp.asarray(spec.origin_key, jnp.int32)
     inside = jnp.all((g >= 0) & (g < jnp.asarray(spec.shape, jnp.int32)), axis=-1)
