@@ -113,12 +113,17 @@ def write_report(args, results, plans, bins, spec, cams, scene, bounds) -> None:
         f"recall: surface voxels within {args.max_range:g} m of the camera path with a mapped-occupied voxel "
         "within one voxel; IoU = PR / (P + R - PR).",
         "",
-        "| depth | occupied voxels | precision | recall (surface <= 15 m) | IoU |",
-        "|---|---:|---:|---:|---:|",
+        "Exact depth's recall is the upper bound: the rest of the surface within 15 m was never in view "
+        "(behind the camera, outside its 62 x 48 degree field of view, occluded, or too sparsely sampled at "
+        f"{args.width}x{args.height}); the last column is the recall relative to it.",
+        "",
+        "| depth | occupied voxels | precision | recall (surface <= 15 m) | IoU | recall / exact depth's |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     for d in DEPTHS:
         r = results[d]
-        lines.append(f"| {LABELS[d]} | {r['occupied']:,} | {r['precision']:.3f} | {r['recall']:.3f} | {r['iou']:.3f} |")
+        lines.append(f"| {LABELS[d]} | {r['occupied']:,} | {r['precision']:.3f} | {r['recall']:.3f} | {r['iou']:.3f} | "
+                     f"{r['recall'] / results['gt']['recall']:.3f} |")
     lines += ["", "Fraction of the true surface mapped, by distance from the camera path:", "",
               "| distance (m) | surface voxels | " + " | ".join(LABELS[d] for d in DEPTHS) + " |",
               "|---|---:|" + "---:|" * len(DEPTHS)]
