@@ -59,6 +59,7 @@ def main() -> None:
     p.add_argument("--out", default="experiments/results/mapping_planning")
     p.add_argument("--scenes", default=",".join(nav.PLANNING_SCENES))
     p.add_argument("--sources", default=",".join(SOURCES))
+    p.add_argument("--note", default="", help="a sentence on how the checkpoint was trained, for OUT.md")
     args = p.parse_args()
 
     predict, config, step = model_fn(args.workdir, args.checkpoint)
@@ -91,12 +92,39 @@ def main() -> None:
                                                                                "replans", "frames", "straight")}})
             print(f"{name:>9} {src:>6}: {r['reason']:>9} path {r['path_length']:6.2f} m replans {r['replans']:3d} "
                   f"frames {r['frames']:4d} ({r['seconds']:.0f} s)", flush=True)
+    diag = first_frame_errors(predict, K, H, W) if any(s.startswith("model") for s in args.sources.split(",")) else []
     with open(args.out + ".json", "w") as f:
-        json.dump({"workdir": os.path.abspath(args.workdir), "checkpoint_step": int(step), "rows": rows}, f, indent=1)
-    write_report(args, rows, runs, step, H, W, cfg)
+        json.dump({"workdir": os.path.abspath(args.workdir), "checkpoint_step": int(step), "rows": rows,
+                   "first_frame": diag}, f, indent=1)
+    write_report(args, rows, runs, step, H, W, cfg, diag)
 
 
-def write_report(args, rows, runs, step, H, W, cfg) -> None:
+def first_frame_errors(predict, K, H, W) -> list:
+    """The completed depth of each scene's first frame (at the start, facing the goal) against the
+    exact depth: RMSE, the share of pixels predicted more than 1 m short (phantom obstacles in
+    front of the true surface), and the medians in the rows around the horizon."""
+    from tofjax.data.synthetic import look_pose
+
+    out = []
+    for name in nav.PLANNING_SCENES:
+        scene, start, goal, cam_h, _, _ = nav.planning_scene(name)
+        yaw = math.atan2(goal[1] - start[1], goal[0] - start[0])
+        pose = look_pose(np.array([start[0], start[1], cam_h]), yaw, math.radians(nav.NavConfig().pitch_deg))
+        frame = render_frame(scene, pose, K, H, W)
+        tof = simulate_tof(scene, pose, K, H, W, seed=[0, 1])
+        pred, gt = predict(frame["rgb"], tof, K, [0, 2]), frame["depth"]
+        ok = gt > 0
+        band = np.zeros_like(ok)
+        band[int(0.375 * H):int(0.625 * H)] = True
+        sel = ok & band
+        out.append({"scene": name, "rmse": float(np.sqrt(np.mean((pred[ok] - gt[ok]) ** 2))),
+                    "short_1m": float(np.mean(pred[ok] < gt[ok] - 1.0)),
+                    "horizon_exact_median": float(np.median(gt[sel])),
+                    "horizon_pred_median": float(np.median(pred[sel])), "tof_pixels": int((tof > 0).sum())})
+    return out
+
+
+def write_report(args, rows, runs, step, H, W, cfg, diag) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -104,7 +132,8 @@ def write_report(args, rows, runs, step, H, W, cfg) -> None:
 
     lines = ["# The planning effect: raw ToF vs completed vs exact depth", "",
              f"`python experiments/mapping_planning.py --workdir {args.workdir} --checkpoint {args.checkpoint}` "
-             f"(checkpoint step {step}); camera {W}x{H}, 1.0 m high, pitched {-cfg.pitch_deg:g} deg down, "
+             f"(checkpoint step {step}). {args.note}", "",
+             f"Camera {W}x{H}, 1.0 m high, pitched {-cfg.pitch_deg:g} deg down, "
              f"{cfg.step} m per frame, at most {cfg.max_frames} frames; map 0.1 m voxels, rays cut at 15 m; A* on "
              f"the plan of heights 0.7-1.3 m, obstacles inflated by {cfg.robot_radius} m, unknown = free, "
              "replanned when the remaining path is blocked. Success = within "
@@ -114,6 +143,14 @@ def write_report(args, rows, runs, step, H, W, cfg) -> None:
     for r in rows:
         lines.append(f"| {r['scene']} | {LABELS[r['depth']]} | {'yes' if r['success'] else 'no'} | {r['reason']} | "
                      f"{r['path_length']:.2f} | {r['straight']:.1f} | {r['replans']} | {r['frames']} |")
+    if diag:
+        lines += ["", "The completed depth (from ToF) of the first frame, at the start facing the goal, against the "
+                  "exact depth:", "",
+                  "| scene | ToF pixels | RMSE (m) | pixels > 1 m short | median depth, middle quarter of rows: "
+                  "exact / completed (m) |", "|---|---:|---:|---:|---:|"]
+        for d in diag:
+            lines.append(f"| {d['scene']} | {d['tof_pixels']} | {d['rmse']:.2f} | {100 * d['short_1m']:.0f} % | "
+                         f"{d['horizon_exact_median']:.1f} / {d['horizon_pred_median']:.1f} |")
     lines += ["", "![paths](mapping_planning.png)", ""]
     with open(args.out + ".md", "w") as f:
         f.write("\n".join(lines))

@@ -42,6 +42,7 @@ def main() -> None:
     p.add_argument("--width", type=int, default=96)
     p.add_argument("--stride", type=int, default=1)
     p.add_argument("--max-range", type=float, default=15.0)
+    p.add_argument("--note", default="", help="a sentence on how the checkpoint was trained, for OUT.md")
     args = p.parse_args()
 
     data = os.path.join(args.work, "data")
@@ -106,7 +107,7 @@ def write_report(args, results, plans, bins, spec, cams, scene, bounds) -> None:
         f"Maps: `tofjax map`, 0.1 m voxels, rays cut at {args.max_range:g} m, stride {args.stride}, OctoMap's "
         f"hit 0.7 / miss 0.4 / clamp 0.12-0.97 / occupied 0.5, one grid for all (bounds {bounds} m, "
         f"{np.prod(spec.shape) / 1e6:.1f} M voxels). Completed depth: checkpoint "
-        f"`{model_map['workdir']}` step {model_map['checkpoint_step']}, from the raw ToF or from ToF&Visual.",
+        f"`{model_map['workdir']}` step {model_map['checkpoint_step']}, from the raw ToF or from ToF&Visual. {args.note}",
         "",
         "Truth: a voxel is solid if its interior overlaps a box; surface = solid with a non-solid face "
         "neighbour. Precision: mapped-occupied voxels within one voxel (26-neighbourhood) of a solid one; "
