@@ -4,7 +4,7 @@ import numpy as np
 
 from tofjax.data.scenes import MAT, Scene
 from tofjax.data.synthetic import camera_trajectory, intrinsics_for_size, look_pose, make_scene, render_frame
-from tofjax.data.tof_sim import ToFConfig, reproject, simulate_tof, tof_from_depth, tof_intrinsics, tof_native
+from tofjax.data.tof_sim import reproject, simulate_tof, tof_from_depth, tof_intrinsics, tof_native
 
 
 def wall_scene(material: str, distance: float) -> Scene:

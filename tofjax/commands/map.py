@@ -17,7 +17,6 @@ nothing is written on an error.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
