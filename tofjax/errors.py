@@ -27,6 +27,10 @@ class InputError(TofjaxError, ValueError):
     """An input file or array that is missing, unreadable or malformed (named by path)."""
 
 
+class MissingFileError(InputError, FileNotFoundError):
+    """An input file that does not exist."""
+
+
 class DataError(InputError):
     """A dataset folder or record that is missing or malformed."""
 

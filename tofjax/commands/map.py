@@ -24,6 +24,7 @@ import time
 
 import numpy as np
 
+from tofjax.errors import NonFiniteError
 from tofjax.commands.common import UsageError, one_line_errors, parse, require, warn
 
 PROG = "tofjax map"
@@ -147,7 +148,7 @@ def complete_depth(frames, workdir, checkpoint, fit, seed, progress):
                 pred = np.asarray(forward(variables, batch))[0, ..., 0]
             compiled.add(shape)
         if not np.all(np.isfinite(pred)):
-            raise ValueError(f"{f['path']}: the network returned non-finite depth; nothing written")
+            raise NonFiniteError(f"{f['path']}: the network returned non-finite depth; nothing written")
         f["depth"], f["K"] = (pred[:oh, :ow], f["K"]) if fit == "pad" else (pred, K)
         f["rgb"] = None
     return step

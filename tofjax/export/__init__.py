@@ -26,6 +26,8 @@ from typing import Callable
 
 import numpy as np
 
+from tofjax.errors import InputError, MissingExtraError, MissingFileError
+
 INPUT_NAMES = ("rgb", "sparse_depth", "points", "point_mask")
 INPUT_DTYPES = {"rgb": np.float32, "sparse_depth": np.float32, "points": np.float32, "point_mask": np.bool_}
 OUTPUT_NAME = "pred"
@@ -54,7 +56,7 @@ def require(name: str):
     try:
         return importlib.import_module(module)
     except ImportError:
-        raise ImportError(f"{purpose} needs {module}, which is not installed: {pip}") from None
+        raise MissingExtraError(f"{purpose} needs {module}, which is not installed: {pip}") from None
 
 
 def metadata_path(path: str) -> str:
@@ -67,12 +69,12 @@ def read_metadata(path: str) -> dict:
     version, and per format its details (ONNX: opset and op types; IREE: backend and CPU)."""
     meta = metadata_path(path)
     if not os.path.isfile(meta):
-        raise FileNotFoundError(f"{meta}: no such file (every exported artifact has its JSON beside it)")
+        raise MissingFileError(f"{meta}: no such file (every exported artifact has its JSON beside it)")
     try:
         with open(meta) as f:
             return json.load(f)
     except json.JSONDecodeError as e:
-        raise ValueError(f"{meta}: not valid JSON ({e})") from None
+        raise InputError(f"{meta}: not valid JSON ({e})") from None
 
 
 class ExportedModel:
@@ -98,11 +100,11 @@ class ExportedModel:
 def load(path: str) -> ExportedModel:
     """Open an artifact written by `tofjax export` (the format is read from PATH.json)."""
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such exported artifact")
+        raise MissingFileError(f"{path}: no such exported artifact")
     metadata = read_metadata(path)
     fmt = metadata.get("format")
     if fmt not in FORMATS:
-        raise ValueError(f"{metadata_path(path)}: unknown format {fmt!r} (expected one of {', '.join(FORMATS)})")
+        raise InputError(f"{metadata_path(path)}: unknown format {fmt!r} (expected one of {', '.join(FORMATS)})")
     run = {"stablehlo": _stablehlo_runner, "onnx": _onnx_runner, "iree": _iree_runner}[fmt](path)
     return ExportedModel(path, metadata, run)
 
@@ -116,7 +118,7 @@ def _stablehlo_runner(path: str):
         try:
             exported = export.deserialize(bytearray(f.read()))
         except Exception as e:  # flatbuffers raise a variety of types on a damaged file
-            raise ValueError(f"{path}: not a jax.export artifact ({type(e).__name__})") from None
+            raise InputError(f"{path}: not a jax.export artifact ({type(e).__name__})") from None
     call = jax.jit(exported.call)  # one compile per input shape, cached
     return lambda args: call(*args)
 

@@ -20,6 +20,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from tofjax.errors import CheckFailed, ConfigError
 from tofjax.export import FORMATS, INPUT_NAMES, OUTPUT_NAME, metadata_path, require
 
 STABLEHLO_PLATFORMS = ("cpu", "cuda", "tpu")
@@ -41,12 +42,12 @@ def check_shapes(shapes: Shapes, knn_k: int) -> None:
     """ValueError (one line) for sizes the model cannot take."""
     for name in ("batch", "height", "width", "points"):
         if getattr(shapes, name) < 1:
-            raise ValueError(f"--{name} {getattr(shapes, name)}: must be positive")
+            raise ConfigError(f"--{name} {getattr(shapes, name)}: must be positive")
     if shapes.height % 16 or shapes.width % 16:
-        raise ValueError(f"--height {shapes.height} --width {shapes.width}: both must be divisible by 16 "
+        raise ConfigError(f"--height {shapes.height} --width {shapes.width}: both must be divisible by 16 "
                          "(four stride-2 stages); pad or crop, e.g. 240x320, 480x640")
     if shapes.points < knn_k:
-        raise ValueError(f"--points {shapes.points}: need at least knn_k={knn_k} points (pad with "
+        raise ConfigError(f"--points {shapes.points}: need at least knn_k={knn_k} points (pad with "
                          "point_mask False)")
 
 
@@ -78,7 +79,7 @@ def input_specs(shapes: Shapes, dynamic: Iterable[str] = (), knn_k: int = 20) ->
     dynamic = set(dynamic)
     unknown = dynamic - set(SYMBOLIC_DIMS)
     if unknown:
-        raise ValueError(f"--dynamic {','.join(sorted(unknown))}: unknown (use any of {','.join(SYMBOLIC_DIMS)})")
+        raise ConfigError(f"--dynamic {','.join(sorted(unknown))}: unknown (use any of {','.join(SYMBOLIC_DIMS)})")
     dims = [("b" if "batch" in dynamic else str(shapes.batch)),
             ("16*h" if "size" in dynamic else str(shapes.height)),
             ("16*w" if "size" in dynamic else str(shapes.width)),
@@ -122,7 +123,7 @@ def onnx_artifact(fn: Callable, shapes: Shapes) -> tuple[bytes, dict]:
     op_types = sorted(_onnx_op_types(model))
     custom = sorted(f"{d}::{op}" for d, op in op_types if d not in STANDARD_ONNX_DOMAINS)
     if custom or model.functions:
-        raise ValueError(f"jax2onnx produced ops outside the standard ONNX domain: "
+        raise CheckFailed(f"jax2onnx produced ops outside the standard ONNX domain: "
                          f"{', '.join(custom or [f.name for f in model.functions])}")
     info = _shape_record(specs, specs[1])  # pred has sparse_depth's shape
     info["onnx"] = {"opset": max(o.version for o in model.opset_import if o.domain in STANDARD_ONNX_DOMAINS),
@@ -160,7 +161,7 @@ def iree_artifact(fn: Callable, shapes: Shapes, target_cpu: str = "host") -> tup
                                     extra_args=[f"--iree-llvmcpu-target-cpu={target_cpu}"])
     except compiler.CompilerToolError as e:
         errors = [line.strip() for line in str(e).splitlines() if "error:" in line]
-        raise ValueError(f"iree-compile failed: {errors[0] if errors else str(e).splitlines()[0]}") from None
+        raise CheckFailed(f"iree-compile failed: {errors[0] if errors else str(e).splitlines()[0]}") from None
     info = _shape_record(specs, specs[1])
     info["iree"] = {"target_backend": "llvm-cpu", "target_cpu": target_cpu, "driver": "local-task",
                     "iree_base_compiler": _version("iree-base-compiler")}
@@ -206,11 +207,11 @@ def export_model(cfg, variables, fmt: str, shapes: Shapes, out: str, source: dic
     import tofjax
 
     if fmt not in FORMATS:
-        raise ValueError(f"--format {fmt!r}: unknown (use {', '.join(FORMATS)})")
+        raise ConfigError(f"--format {fmt!r}: unknown (use {', '.join(FORMATS)})")
     dynamic = tuple(dynamic) if fmt == "stablehlo" else ()
     check_shapes(shapes, cfg.knn_k)
     if "points" in dynamic and cfg.knn_block_size:
-        raise ValueError("--dynamic points needs model.knn_block_size=0 (blocked kNN slices by N)")
+        raise ConfigError("--dynamic points needs model.knn_block_size=0 (blocked kNN slices by N)")
     fn = serving_function(cfg, variables)
     if fmt == "stablehlo":
         data, info = stablehlo_artifact(fn, shapes, dynamic, cfg.knn_k)

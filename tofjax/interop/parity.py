@@ -8,7 +8,7 @@ import os
 
 import numpy as np
 
-from tofjax.errors import InputError
+from tofjax.errors import InputError, MissingFileError
 
 
 TENSORS = ("enc_0", "enc_1", "enc_2", "enc_3", "enc_4", "branch3d", "pred_init", "pred_2",
@@ -20,7 +20,7 @@ TIE_ULPS = 8.0
 def load_io(path: str) -> dict[str, np.ndarray]:
     """Read an IO fixture; one-line errors for a missing file or missing inputs."""
     if not os.path.isfile(path):
-        raise InputError(f"{path}: no such IO file")
+        raise MissingFileError(f"{path}: no such IO file")
     with np.load(path) as data:
         io = {k: np.asarray(data[k]) for k in data.files}
     missing = [k for k in ("rgb", "dep", "pc") if k not in io]

@@ -23,7 +23,7 @@ from typing import Mapping
 import jax
 import numpy as np
 
-from tofjax.errors import InputError, MissingExtraError
+from tofjax.errors import InputError, MissingExtraError, MissingFileError
 
 # Keys of the reference state dict that its forward pass never uses.
 _UNUSED_PATTERNS = (
@@ -47,7 +47,7 @@ def load_state_dict(path: str) -> dict[str, np.ndarray]:
     """Read a reference state dict: `.npz` keyed by torch names, or a torch `.pt`/`.pth`
     (a checkpoint dict holding `net`, or a bare state dict; needs the `torch` extra)."""
     if not os.path.isfile(path):
-        raise InputError(f"{path}: no such state-dict file")
+        raise MissingFileError(f"{path}: no such state-dict file")
     if path.endswith(".npz"):
         try:
             with np.load(path) as data:

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tofjax.errors import CheckFailed, InputError
+from tofjax.errors import CheckFailed, InputError, MissingFileError
 
 GROUPS = (("branch3d", "encoder.branch3d_stage0."), ("encoder", "encoder."),
           ("decoder", "decoder."), ("dyspn", "dyspn."))
@@ -56,7 +56,7 @@ def fp64_path(train_step_path: str) -> str:
 
 def load_npz(path: str, what: str) -> dict[str, np.ndarray]:
     if not os.path.isfile(path):
-        raise InputError(f"{path}: no such {what} file")
+        raise MissingFileError(f"{path}: no such {what} file")
     try:
         with np.load(path, allow_pickle=False) as data:
             return {k: np.asarray(data[k]) for k in data.files}

@@ -11,6 +11,7 @@ import os
 
 import numpy as np
 
+from tofjax.errors import ConfigError
 from tofjax.mapping import occupancy as occ
 
 
@@ -43,7 +44,7 @@ def bounds_for_frames(frames, params: occ.MapParams, voxel: float, margin: float
         lo, hi = np.minimum(lo, a), np.maximum(hi, b)
     spec = occ.grid_for_bounds(lo - margin, hi + margin, voxel)
     if spec.size > max_voxels:
-        raise ValueError(f"the frames span {np.round(hi - lo, 1).tolist()} m: {spec.size / 1e6:.0f} M voxels of "
+        raise ConfigError(f"the frames span {np.round(hi - lo, 1).tolist()} m: {spec.size / 1e6:.0f} M voxels of "
                          f"{voxel} m, more than {max_voxels / 1e6:.0f} M; give --bounds, a larger --voxel or a "
                          "shorter --max_range")
     return spec

@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from tofjax.errors import ConfigError
 from tofjax.data.scenes import MAT, Scene
 from tofjax.mapping import occupancy as occ
 from tofjax.mapping import planning, views
@@ -80,7 +81,7 @@ def planning_scene(name: str, scale: float = 1.0):
         start, goal = (2 * s, 0.0), (32 * s, 0.0)
         lower, upper = (-0.4, -12.4 * s, -0.2), (40.4 * s, 12.4 * s, h + 0.2)
     else:
-        raise ValueError(f"planning_scene: unknown {name!r}; one of {PLANNING_SCENES}")
+        raise ConfigError(f"planning_scene: unknown {name!r}; one of {PLANNING_SCENES}")
     scene = _box_scene(name, boxes, [(*start, 1.0), (*goal, 1.0)])
     return scene, np.array(start), np.array(goal), 1.0, np.array(lower), np.array(upper)
 

@@ -34,6 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tofjax.errors import ConfigError
+
 UNSEEN, FREE, OCCUPIED = 0, 1, 2   # per-scan update codes (and the state maps of `classify`)
 
 
@@ -59,16 +61,16 @@ class MapParams:
         for name in ("p_hit", "p_miss", "clamp_min", "clamp_max", "occupied_threshold"):
             v = getattr(self, name)
             if not 0.0 < v < 1.0:
-                raise ValueError(f"map params: {name}={v} must be a probability strictly between 0 and 1")
+                raise ConfigError(f"map params: {name}={v} must be a probability strictly between 0 and 1")
         if not self.p_hit > 0.5 > self.p_miss:
-            raise ValueError(f"map params: need p_hit > 0.5 > p_miss, got p_hit={self.p_hit} p_miss={self.p_miss}")
+            raise ConfigError(f"map params: need p_hit > 0.5 > p_miss, got p_hit={self.p_hit} p_miss={self.p_miss}")
         if not self.clamp_min < self.occupied_threshold <= self.clamp_max:
-            raise ValueError(f"map params: need clamp_min < occupied_threshold <= clamp_max, got {self.clamp_min}, "
+            raise ConfigError(f"map params: need clamp_min < occupied_threshold <= clamp_max, got {self.clamp_min}, "
                              f"{self.occupied_threshold}, {self.clamp_max}")
         if not (self.max_range > 0 and math.isfinite(self.max_range)):
-            raise ValueError(f"map params: max_range={self.max_range} must be a positive number of metres")
+            raise ConfigError(f"map params: max_range={self.max_range} must be a positive number of metres")
         if int(self.stride) != self.stride or self.stride < 1:
-            raise ValueError(f"map params: stride={self.stride} must be a positive integer")
+            raise ConfigError(f"map params: stride={self.stride} must be a positive integer")
 
 
 def logit(p: float) -> float:
@@ -89,9 +91,9 @@ class GridSpec:
 
     def __post_init__(self):
         if not (self.voxel > 0 and math.isfinite(self.voxel)):
-            raise ValueError(f"grid: voxel={self.voxel} must be a positive number of metres")
+            raise ConfigError(f"grid: voxel={self.voxel} must be a positive number of metres")
         if len(self.shape) != 3 or min(self.shape) < 1:
-            raise ValueError(f"grid: shape {self.shape} must be three positive voxel counts")
+            raise ConfigError(f"grid: shape {self.shape} must be three positive voxel counts")
 
     @property
     def size(self) -> int:
@@ -117,9 +119,9 @@ def grid_for_bounds(lower, upper, voxel: float = 0.1) -> GridSpec:
     lower..upper (each (3,) metres)."""
     lower, upper = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
     if lower.shape != (3,) or upper.shape != (3,) or not np.all(np.isfinite([lower, upper])):
-        raise ValueError(f"grid bounds must be two finite (3,) corners, got {lower} and {upper}")
+        raise ConfigError(f"grid bounds must be two finite (3,) corners, got {lower} and {upper}")
     if np.any(upper <= lower):
-        raise ValueError(f"grid bounds: upper {upper} must exceed lower {lower} on every axis")
+        raise ConfigError(f"grid bounds: upper {upper} must exceed lower {lower} on every axis")
     lo = np.floor(lower / voxel).astype(np.int64)
     hi = np.ceil(upper / voxel).astype(np.int64)
     return GridSpec(float(voxel), tuple(int(v) for v in lo), tuple(int(v) for v in np.maximum(hi - lo, 1)))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from tofjax.errors import MissingExtraError
 from tofjax.mapping.occupancy import FREE, OCCUPIED, UNSEEN, GridSpec, MapParams
 
 STATES = ("unknown", "free", "occupied")
@@ -21,7 +22,7 @@ def import_octomap():
     try:
         import octomap
     except ImportError:
-        raise ImportError("the OctoMap cross-check needs octomap-python: pip install -e \".[octomap]\" "
+        raise MissingExtraError("the OctoMap cross-check needs octomap-python: pip install -e \".[octomap]\" "
                           "(or pip install octomap-python)") from None
     return octomap
 

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from tofjax.errors import InputError
 from tofjax.mapping.occupancy import OCCUPIED
 
 _MOVES = [(-1, 0, 1.0), (1, 0, 1.0), (0, -1, 1.0), (0, 1, 1.0),
@@ -40,7 +41,7 @@ def astar(blocked, start, goal):
     start, goal = tuple(int(v) for v in start), tuple(int(v) for v in goal)
     for name, c in (("start", start), ("goal", goal)):
         if not (0 <= c[0] < h and 0 <= c[1] < w):
-            raise ValueError(f"astar: {name} {c} outside the {h}x{w} plan")
+            raise InputError(f"astar: {name} {c} outside the {h}x{w} plan")
     if blocked[goal]:
         return None
     sq2 = math.sqrt(2) - 2.0

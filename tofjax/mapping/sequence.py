@@ -18,6 +18,7 @@ import os
 
 import numpy as np
 
+from tofjax.errors import ConfigError
 from tofjax.data.laser_tof import DataError, read_depth_png, read_rgb
 
 LAYOUTS = ("laser_tof", "redwood")
@@ -50,7 +51,7 @@ class Sequence:
         """Frame i -> rgb (H,W,3) uint8, depth (H,W) float32 metres (0 = none) of the chosen input
         (tof, tof_visual or gt), K (4,), pose (4,4), path (the depth file, for messages)."""
         if inputs not in ("tof", "tof_visual", "gt"):
-            raise ValueError(f"inputs {inputs!r}: one of tof, tof_visual, gt")
+            raise ConfigError(f"inputs {inputs!r}: one of tof, tof_visual, gt")
         if self.layout == "redwood":
             rec = self._source.load(i)
             depth = {"tof": rec["tof"], "tof_visual": rec["visual"], "gt": rec["gt"]}[inputs]

@@ -19,6 +19,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from tofjax.errors import ConfigError
 from tofjax.models.layers import CoordAtt, batch_norm, conv
 from tofjax.ops import graph, knn as knn_ops, sampling, scatter
 from tofjax.ops.reduce import max_reduce
@@ -38,7 +39,7 @@ def point_features(points: jax.Array, mode: str) -> jax.Array:
     if mode == "scaled":
         scale = jnp.array([1 / 240.0, 1 / 320.0, 1, 1, 1, 1, 1, 1], points.dtype)
         return points * scale
-    raise ValueError(f"model.point_features: unknown mode {mode!r} (use 'reference' or 'scaled')")
+    raise ConfigError(f"model.point_features: unknown mode {mode!r} (use 'reference' or 'scaled')")
 
 
 class EdgeConv(nn.Module):
@@ -134,7 +135,7 @@ class Branch3D(nn.Module):
             per_point = project[1](project[0](desc[:, :, None, :]))[:, :, 0]       # (B, N, 32)
             return scatter.jpp_pool(per_point, pixels, mask, cells), extras
         if cfg.branch3d_interaction != "jpp":
-            raise ValueError(f"model.branch3d_interaction={cfg.branch3d_interaction!r}: "
+            raise ConfigError(f"model.branch3d_interaction={cfg.branch3d_interaction!r}: "
                              "use 'jpp' or 'sparse_to_dense'")
         with jax.named_scope("jpp"):
             grid = jax.nn.softmax(scatter.jpp_pool(desc, pixels, mask, cells), axis=-1)  # (B, H/2, W/2, 64)
