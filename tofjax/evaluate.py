@@ -1,7 +1,11 @@
 """Evaluation under the paper's protocols, for the network and the classical baselines alike.
 
-Protocols: "tof" (ToF depth only), "tof_visual" (ToF + all visual-SLAM points) and the SLAM
-degradation rows "slam50", "slam20", "slam0" (ToF + 50 / 20 / 0 % of the visual points).
+Protocols: "tof" (ToF depth only), "tof_visual" (ToF + all visual-SLAM points: the default SLAM,
+Oriented-FAST keypoints and a bundle-adjusted map), the SLAM degradation rows "slam50", "slam20",
+"slam0" (ToF + 50 / 20 / 0 % of the visual points), and the other SLAMs of the paper's SLAM table,
+"shi_tomasi" (VINS-Mono-like keypoints) and "no_ba" (no backend optimisation), which read the maps
+`tofjax make-data --slam_variants shi_tomasi,no_ba` writes (tofjax.data.slam_sim.SLAM_VARIANTS).
+SuperPoint-SLAM has no protocol: its learned detector needs weights not available offline.
 `Evaluator.run` makes one pass over a split and scores every method on the same batches with the
 same metric code; `evaluate_workdir` restores a checkpoint and writes the report.
 """
@@ -29,7 +33,11 @@ PROTOCOLS = {
     "slam50": ("tof_visual", 0.5),
     "slam20": ("tof_visual", 0.2),
     "slam0": ("tof_visual", 0.0),
+    "shi_tomasi": ("tof_visual", 1.0),
+    "no_ba": ("tof_visual", 1.0),
 }
+# Protocols that read their ToF&Visual maps from another folder than sparse_visual/.
+PROTOCOL_VISUAL_FOLDERS = {"shi_tomasi": "sparse_visual_shi_tomasi", "no_ba": "sparse_visual_no_ba"}
 
 
 # The evaluation inputs (point subsample, kept SLAM points) are drawn with this fixed seed, not the
@@ -56,11 +64,13 @@ def make_eval_loader(config, split: str, protocol: str, loader_fn: Callable | No
 
     input_mode, keep = PROTOCOLS[protocol]
     loader_fn = loader_fn or default_loader_fn()
+    # Only the protocols of another SLAM name their folder, so stand-in loaders need not know it.
+    folder = {"visual_folder": PROTOCOL_VISUAL_FOLDERS[protocol]} if protocol in PROTOCOL_VISUAL_FOLDERS else {}
     return loader_fn(config.data.root, split, batch_size=batch_size or config.eval_batch_size,
                      num_points=config.data.num_points, seed=EVAL_SEED, train=False,
                      input_mode=input_mode, visual_keep_fraction=keep, num_epochs=1,
                      worker_count=config.data.worker_count, drop_remainder=False,
-                     **{**data_source_kwargs(config), **(source_overrides or {})})
+                     **{**data_source_kwargs(config), **folder, **(source_overrides or {})})
 
 
 def any_size_source(config, fit: str = "none") -> dict:
@@ -75,9 +85,10 @@ def any_size_source(config, fit: str = "none") -> dict:
 
 def missing_inputs(config, split: str, protocol: str) -> str | None:
     """Why `protocol` cannot run on this split (e.g. "no sparse_visual map <path>"), or None."""
-    from tofjax.data.laser_tof import load_split, visual_name
+    from tofjax.data.laser_tof import VISUAL_FOLDER, load_split, visual_name
 
     input_mode, _ = PROTOCOLS[protocol]
+    folder = PROTOCOL_VISUAL_FOLDERS.get(protocol, VISUAL_FOLDER)
     if input_mode != "tof_visual":
         return None
     if config.data.format != "laser_tof":
@@ -85,9 +96,10 @@ def missing_inputs(config, split: str, protocol: str) -> str | None:
     root = config.data.root
     entries = load_split(os.path.join(root, "split.json")).get(split, [])
     for e in entries:
-        path = os.path.join(root, visual_name(e["guide_name"]))
+        path = os.path.join(root, visual_name(e["guide_name"], folder))
         if not os.path.exists(path):
-            return f"no ToF&Visual map {path}"
+            hint = " (written by `tofjax make-data --slam_variants`)" if protocol in PROTOCOL_VISUAL_FOLDERS else ""
+            return f"no ToF&Visual map {path}{hint}"
     return None
 
 

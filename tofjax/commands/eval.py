@@ -1,6 +1,7 @@
 """`tofjax eval --workdir W [--checkpoint latest|best|STEP] --split test --protocol P [--fit crop|pad]`.
 
-P is one of tof, tof_visual, slam50, slam20, slam0, or "all". The network and the classical
+P is one of tof, tof_visual, slam50, slam20, slam0, shi_tomasi, no_ba (the last two need the maps
+of `tofjax make-data --slam_variants shi_tomasi,no_ba`), or "all". The network and the classical
 baselines are scored on the same batches; metrics JSON, a markdown table, panels and the
 REL-by-range plot go to W/eval/step_<k>/<split>_<protocol>/ (or --out).
 
@@ -24,7 +25,7 @@ def _define(fv):
     flags.DEFINE_string("workdir", None, "run folder written by `tofjax train`", flag_values=fv)
     flags.DEFINE_string("checkpoint", "latest", "latest, best (validation RMSE) or a step number", flag_values=fv)
     flags.DEFINE_string("split", "test", "dataset split", flag_values=fv)
-    flags.DEFINE_string("protocol", "tof", "tof, tof_visual, slam50, slam20, slam0, a comma list, or all",
+    flags.DEFINE_string("protocol", "tof", "tof, tof_visual, slam50, slam20, slam0, shi_tomasi, no_ba, a comma list, or all",
                         flag_values=fv)
     flags.DEFINE_string("data_root", None, "dataset folder (default: the one in the checkpoint's config)",
                         flag_values=fv)

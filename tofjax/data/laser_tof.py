@@ -110,13 +110,20 @@ def load_split(path: str) -> dict:
     return split
 
 
-def visual_name(guide_name: str) -> str:
-    """The ToF&Visual twin of a ToF-only path: <seq>/sparse/<ts>.png -> <seq>/sparse_visual/<ts>.png."""
+VISUAL_FOLDER = "sparse_visual"  # the ToF&Visual maps of the default SLAM (ORB-SLAM3-like points)
+
+
+def visual_name(guide_name: str, folder: str = VISUAL_FOLDER) -> str:
+    """The ToF&Visual twin of a ToF-only path: <seq>/sparse/<ts>.png -> <seq>/<folder>/<ts>.png.
+
+    folder: sparse_visual (default), or the folder of another simulated SLAM
+    (tofjax.data.slam_sim.SLAM_VARIANTS, e.g. sparse_visual_shi_tomasi).
+    """
     head, fname = os.path.split(guide_name)
     seq, leaf = os.path.split(head)
     if leaf != "sparse":
         raise DataError(f"{guide_name}: guide_name must lie in a 'sparse' folder")
-    return os.path.join(seq, "sparse_visual", fname)
+    return os.path.join(seq, folder, fname)
 
 
 def list_sequence(root: str, sequence: str) -> list[dict]:
@@ -138,11 +145,11 @@ def make_split(root: str, seed: int, val_sequences: int = 1, test_sequences: int
     return {k: [e for s in sorted(v) for e in list_sequence(root, s)] for k, v in parts.items()}
 
 
-def read_entry(root: str, entry: dict, input_mode: str = "tof") -> dict:
+def read_entry(root: str, entry: dict, input_mode: str = "tof", visual_folder: str = VISUAL_FOLDER) -> dict:
     """Read one frame: rgb (H,W,3) uint8, tof (H,W), visual (H,W) or None, gt (H,W) metres.
 
-    visual is the ToF&Visual map (input_mode "tof_visual"), None for "tof". All maps must
-    share the RGB size.
+    visual is the ToF&Visual map (input_mode "tof_visual") read from `visual_folder`, None for
+    "tof". All maps must share the RGB size.
     """
     rgb_path = os.path.join(root, entry["rgb_name"])
     rgb = read_rgb(rgb_path)
@@ -150,7 +157,7 @@ def read_entry(root: str, entry: dict, input_mode: str = "tof") -> dict:
            "gt": read_depth_png(os.path.join(root, entry["gt_name"])), "visual": None}
     paths = {"tof": entry["guide_name"], "gt": entry["gt_name"]}
     if input_mode == "tof_visual":
-        paths["visual"] = visual_name(entry["guide_name"])
+        paths["visual"] = visual_name(entry["guide_name"], visual_folder)
         out["visual"] = read_depth_png(os.path.join(root, paths["visual"]))
     elif input_mode != "tof":
         raise DataError(f"input_mode: unknown {input_mode!r}; use 'tof' or 'tof_visual'")

@@ -1,6 +1,7 @@
 """`tofjax make-data`: write a synthetic dataset in the LASER-ToF layout.
 
-<out>/<seq>/{color,gt,sparse,sparse_visual}/<frame>.png, <out>/<seq>/poses.txt (camera-to-world
+<out>/<seq>/{color,gt,sparse,sparse_visual}/<frame>.png (and sparse_visual_<variant>/ for each of
+--slam_variants, the other SLAMs of the paper's SLAM table: tofjax.data.slam_sim.SLAM_VARIANTS), <out>/<seq>/poses.txt (camera-to-world
 rows, metres), <out>/intrinsics.json and <out>/split.json (val/test sequences unseen in train).
 The same arguments give byte-identical files: every random draw is seeded from
 (seed, sequence, frame) and PNG/JSON/text writers are deterministic. --out must be new or empty
@@ -10,6 +11,7 @@ is complete, so no run mixes with another's files.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import shutil
@@ -21,7 +23,7 @@ import numpy as np
 
 from tofjax.commands.common import UsageError, one_line_errors, parse, require
 from tofjax.data.laser_tof import depth_to_png16, make_split, write_json, write_png
-from tofjax.data.slam_sim import SlamConfig, combine_tof_visual, simulate_visual_points
+from tofjax.data.slam_sim import SLAM_VARIANTS, SlamConfig, combine_tof_visual, simulate_visual_points
 from tofjax.data.synthetic import SCENE_KINDS, camera_trajectory, intrinsics_for_size, make_scene, render_frame
 from tofjax.data.tof_sim import simulate_tof
 
@@ -48,6 +50,9 @@ def _define(fv):
                       flag_values=fv)
     flags.DEFINE_enum("detector", "orb", ("orb", "fast", "gftt"), "visual-SLAM keypoints", flag_values=fv)
     flags.DEFINE_integer("max_visual_points", 400, "per 640x480 frame", flag_values=fv)
+    flags.DEFINE_list("slam_variants", [], "also write the ToF&Visual maps of these simulated SLAMs "
+                      f"(comma list of {', '.join(SLAM_VARIANTS)}; for the shi_tomasi / no_ba protocols)",
+                      flag_values=fv)
     flags.DEFINE_float("step", 0.25, "camera travel per frame, metres", flag_values=fv)
     flags.DEFINE_bool("quiet", False, "no progress bar", flag_values=fv)
 
@@ -84,6 +89,12 @@ def write_sequence(out: str, i: int, kind: str, args, progress=None) -> None:
         write_png(os.path.join(seq, "gt", name), depth_to_png16(gts[f]))
         write_png(os.path.join(seq, "sparse", name), depth_to_png16(tof))
         write_png(os.path.join(seq, "sparse_visual", name), depth_to_png16(combine_tof_visual(tof, visual)))
+        for variant in args.slam_variants:
+            folder, cfg = SLAM_VARIANTS[variant]
+            cfg = dataclasses.replace(cfg, max_points=args.max_visual_points)
+            # The same seed as the default points: no_ba perturbs the very draws the BA map has.
+            other = simulate_visual_points(frame["rgb"], frame["depth"], key + [2], cfg)
+            write_png(os.path.join(seq, folder, name), depth_to_png16(combine_tof_visual(tof, other)))
         if progress is not None:
             progress.update(1)
     tmp = os.path.join(seq, "poses.txt.tmp")
@@ -118,6 +129,9 @@ def main(argv: list[str]) -> int:
     bad = [k for k in kinds if k not in SCENE_KINDS]
     if bad or not kinds:
         raise UsageError(f"--kinds: unknown {bad}; choose from {list(SCENE_KINDS)}")
+    unknown = [v for v in args.slam_variants if v not in SLAM_VARIANTS]
+    if unknown:
+        raise UsageError(f"--slam_variants: unknown {unknown[0]!r}; choose from {', '.join(SLAM_VARIANTS)}")
     if args.sequences < 1 or args.frames < 1 or args.height < 8 or args.width < 8:
         raise UsageError("need --sequences >= 1, --frames >= 1 and an image of at least 8x8")
     out = os.path.abspath(args.out)

@@ -19,7 +19,7 @@ import numpy as np
 
 from tofjax.data.augment import AugmentConfig, augment
 from tofjax.data.fit import FIT_MODES, fit_maps, size_error
-from tofjax.data.laser_tof import DataError, load_split, read_entry
+from tofjax.data.laser_tof import VISUAL_FOLDER, DataError, load_split, read_entry
 from tofjax.data.sample import assemble_sample
 from tofjax.data.slam_sim import combine_tof_visual
 from tofjax.data.synthetic import intrinsics_for_size
@@ -52,10 +52,13 @@ class LaserToFSource:
     image_size (H, W): every record must have it (one-line error naming the file otherwise).
     fit: None (sizes as they are), or "none" / "crop" / "pad" (`tofjax.data.fit`): records of any
     size are accepted and made a multiple of 16 ("none": must already be one).
+    visual_folder: where the ToF&Visual maps are read from (input_mode "tof_visual"): the default
+    SLAM's sparse_visual/, or another simulated SLAM's (tofjax.data.slam_sim.SLAM_VARIANTS).
     """
 
     def __init__(self, root: str, split: str, input_mode: str = "tof", split_file: str | None = None,
-                 image_size: tuple[int, int] | None = None, fit: str | None = None):
+                 image_size: tuple[int, int] | None = None, fit: str | None = None,
+                 visual_folder: str = VISUAL_FOLDER):
         if input_mode not in INPUT_MODES:
             raise DataError(f"input_mode: unknown {input_mode!r}; use one of {INPUT_MODES}")
         if fit is not None and fit not in FIT_MODES:
@@ -67,6 +70,7 @@ class LaserToFSource:
         self.root, self.input_mode, self.entries = root, input_mode, list(splits[split])
         self.image_size = None if image_size is None else tuple(int(v) for v in image_size)
         self.fit = fit
+        self.visual_folder = visual_folder
         self.intrinsics = read_dataset_intrinsics(root)
         self._sequence_intrinsics: dict[str, tuple | None] = {}
 
@@ -83,7 +87,7 @@ class LaserToFSource:
 
     def load(self, i: int) -> dict:
         entry = self.entries[i]
-        rec = read_entry(self.root, entry, self.input_mode)
+        rec = read_entry(self.root, entry, self.input_mode, self.visual_folder)
         h, w = rec["gt"].shape
         where = os.path.join(self.root, entry["rgb_name"])
         if self.image_size is not None and (h, w) != self.image_size:
@@ -108,15 +112,16 @@ class LaserToFSource:
 
 def make_source(root: str, split: str, *, data_format: str = "laser_tof", input_mode: str = "tof",
                 split_file: str | None = None, image_size: tuple[int, int] | None = None,
-                nyu_samples: int = 500, seed: int = 0, fit: str | None = None):
+                nyu_samples: int = 500, seed: int = 0, fit: str | None = None,
+                visual_folder: str = VISUAL_FOLDER):
     """The record source of one split: LASER-ToF layout, or NYUv2 .h5 files (`tofjax.data.nyu`).
 
     image_size (H, W): LASER-ToF records must have it (one-line error otherwise); NYU frames are
     centre-cropped to it (e.g. 224x304 for the model's multiple-of-16 sizes). fit: see
-    LaserToFSource (NYU frames are always cropped).
+    LaserToFSource (NYU frames are always cropped). visual_folder: see LaserToFSource.
     """
     if data_format == "laser_tof":
-        return LaserToFSource(root, split, input_mode, split_file, image_size, fit)
+        return LaserToFSource(root, split, input_mode, split_file, image_size, fit, visual_folder)
     if data_format == "nyu":
         from tofjax.data.nyu import CROP_H, CROP_W, NyuSource
 
@@ -219,16 +224,17 @@ def make_loader(root: str, split: str, *, batch_size: int, num_points: int = 200
                 num_epochs: int | None = None, worker_count: int = 0, drop_remainder: bool | None = None,
                 split_file: str | None = None, data_format: str = "laser_tof",
                 image_size: tuple[int, int] | None = None, nyu_samples: int = 500,
-                fit: str | None = None, **kwargs) -> grain.IterDataset:
+                fit: str | None = None, visual_folder: str = VISUAL_FOLDER, **kwargs) -> grain.IterDataset:
     """Batches of a dataset at `root` (split JSON root/split.json by default): the LASER-ToF
-    layout, or NYUv2 with data_format="nyu" (see `make_source`).
+    layout, or NYUv2 with data_format="nyu" (see `make_source`, also for visual_folder).
 
     Yields dicts rgb (B,H,W,3), sparse_depth (B,H,W,1), points (B,N,8), point_mask (B,N) bool,
     gt (B,H,W,1), K (B,4), numpy float32. The iterator is checkpointable
     (`it.get_state()` / `it.set_state(state)`).
     """
     src = make_source(root, split, data_format=data_format, input_mode=input_mode, split_file=split_file,
-                      image_size=image_size, nyu_samples=nyu_samples, seed=seed, fit=fit)
+                      image_size=image_size, nyu_samples=nyu_samples, seed=seed, fit=fit,
+                      visual_folder=visual_folder)
     return make_dataset(src, batch_size=batch_size, num_points=num_points, seed=seed, train=train,
                         visual_keep_fraction=visual_keep_fraction, num_epochs=num_epochs,
                         worker_count=worker_count, drop_remainder=drop_remainder, **kwargs)

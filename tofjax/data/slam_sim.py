@@ -23,6 +23,25 @@ class SlamConfig:
     sigma_coeff: float = 0.003        # sigma_z = sigma_coeff * z^2 (0.5 px over a ~0.3 m baseline)
     outlier_fraction: float = 0.03
     max_depth: float = 40.0
+    # Per-frame multiplicative depth error exp(N(0, sigma)) shared by all points of the frame: the
+    # pose / scale error that bundle adjustment removes. 0 = none (a BA-refined map).
+    frame_scale_sigma: float = 0.0
+
+
+# The SLAM table of the paper as simulated variants of the default (ORB-SLAM3-like: Oriented FAST
+# keypoints, bundle-adjusted map). name -> (folder beside sparse/ that `make-data --slam_variants`
+# writes, SlamConfig). SuperPoint-SLAM has no variant: its learned detector needs weights that
+# cannot be fetched offline here.
+SLAM_VARIANTS = {
+    # VINS-Mono tracks Shi-Tomasi corners (cv2 GFTT): other pixels, same depth model.
+    "shi_tomasi": ("sparse_visual_shi_tomasi", SlamConfig(detector="gftt")),
+    # No backend optimisation: the same ORB points, but triangulated from tracking-only poses.
+    # Without BA (i) depth noise is not averaged over many views (sigma x3), (ii) bad matches are
+    # not rejected as reprojection outliers (3 % -> 15 %), and (iii) each frame carries its
+    # uncorrected pose / scale drift (a 5 % per-frame scale error).
+    "no_ba": ("sparse_visual_no_ba", SlamConfig(sigma_coeff=0.009, outlier_fraction=0.15,
+                                                frame_scale_sigma=0.05)),
+}
 
 
 def detect_keypoints(rgb: np.ndarray, cfg: SlamConfig = SlamConfig()) -> np.ndarray:
@@ -72,6 +91,8 @@ def simulate_visual_points(rgb: np.ndarray, gt_depth: np.ndarray, seed,
     bad = rng.random(z.shape) < cfg.outlier_fraction
     # A bad match lands anywhere along the ray: a log-uniform depth error of up to x3.
     noisy = np.where(bad, z * np.exp(rng.uniform(-np.log(3), np.log(3), z.shape)), noisy)
+    if cfg.frame_scale_sigma > 0:  # drawn last, so the other draws match the BA-refined map's
+        noisy = noisy * np.exp(rng.normal(0.0, cfg.frame_scale_sigma))
     noisy = np.clip(noisy, 0.1, cfg.max_depth)
     out[vu[:, 0], vu[:, 1]] = noisy.astype(np.float32)
     return out
