@@ -11,29 +11,18 @@ from __future__ import annotations
 
 import argparse
 
-import jax
-import numpy as np
-
 
 def row_costs(height: int, width: int, points: int) -> list[dict]:
-    from tofjax.flops import paper_convention_counts
-    from tofjax.models.toformer import (ABLATION_ROWS, PAPER_GFLOPS_480x640, ToFormer,
-                                        example_batch, model_config)
+    from tofjax.flops import model_cost
+    from tofjax.models.toformer import ABLATION_ROWS, PAPER_GFLOPS_480x640, model_config
 
-    batch = example_batch(1, height, width, points)
     out = []
     for row, switches in ABLATION_ROWS.items():
         cfg = model_config()
         cfg.update(switches)
-        model = ToFormer(cfg)
-        # Parameter shapes do not depend on the image size.
-        shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), example_batch(1, 32, 32, 32)))
-        counts = paper_convention_counts(lambda v, b: model.apply(v, b)["pred"], shapes, batch)
         paper = PAPER_GFLOPS_480x640.get(row) if (height, width) == (480, 640) else None
-        out.append({"row": row, "switches": switches,
-                    "parameters": int(sum(np.prod(x.shape) for x in jax.tree.leaves(shapes["params"]))),
-                    "gflops_paper_convention": counts["gflops"],
-                    "gflops_conv_linear": 2 * counts["conv_linear"] / 1e9, "paper_gflops": paper})
+        out.append({"row": row, "switches": switches, **model_cost(cfg, height, width, points),
+                    "paper_gflops": paper})
     return out
 
 

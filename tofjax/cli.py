@@ -19,6 +19,7 @@ COMMANDS = {
     "gt": ("tofjax.groundtruth.cli", "build reconstruction-based ground truth from a point-cloud map"),
     "train": ("tofjax.commands.train", "train a model from an ml_collections config"),
     "eval": ("tofjax.commands.eval", "evaluate a checkpoint under a protocol"),
+    "sweep": ("tofjax.commands.sweep", "ablation rows x seeds: train, evaluate, one table (resumable)"),
     "predict": ("tofjax.commands.predict", "complete one RGB + sparse depth pair, or folders of them"),
     "convert": ("tofjax.commands.convert", "turn a reference torch checkpoint into an orbax checkpoint"),
     "export": ("tofjax.commands.export", "the network with its weights as StableHLO, ONNX or IREE"),

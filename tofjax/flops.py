@@ -116,3 +116,20 @@ def paper_convention_counts(fn: Callable, *args) -> dict[str, float]:
         # would not call the layers (nor count them) again.
         jax.eval_shape(lambda *a: fn(*a), *args)
     return {**totals, "gflops": 2 * (totals["conv_linear"] + totals["norm_pool"]) / 1e9}
+
+
+def model_cost(model_cfg, height: int, width: int, points: int) -> dict:
+    """Parameters and paper-convention GFLOPs of ToFormer(model_cfg) on one (height, width)
+    image with `points` points: {"parameters", "gflops_paper_convention", "gflops_conv_linear"}.
+
+    Traced only (jax.eval_shape): seconds on a CPU, nothing compiled.
+    """
+    from tofjax.models.toformer import ToFormer, example_batch
+
+    model = ToFormer(model_cfg)
+    # Parameter shapes do not depend on the image size.
+    shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), example_batch(1, 32, 32, 32)))
+    counts = paper_convention_counts(lambda v, b: model.apply(v, b)["pred"], shapes,
+                                     example_batch(1, height, width, points))
+    return {"parameters": int(sum(np.prod(x.shape) for x in jax.tree.leaves(shapes["params"]))),
+            "gflops_paper_convention": counts["gflops"], "gflops_conv_linear": 2 * counts["conv_linear"] / 1e9}

@@ -1,0 +1,60 @@
+"""The paper's ablation as one sweep: rows A-F and F_sparse_to_dense x seeds, trained on
+synthetic data at a CPU size, scored on ToF&Visual and ToF-only, and row F on the SLAM table.
+
+    tofjax make-data --out data/synth_ablation --sequences 8 --frames 24 --height 48 --width 64 \\
+        --slam_variants shi_tomasi,no_ba
+    tofjax sweep --config experiments/configs/sweeps/ablation.py --workdir runs/ablation
+
+`--config.train.FIELD=VALUE` changes the training config every cell shares (any field of
+laser_tof.py); `--config.rows=A,F --config.seeds=0,1` a subset. Row switches come from
+tofjax.models.toformer.ABLATION_ROWS.
+"""
+
+import os
+import sys
+
+import ml_collections
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from _base import base_config  # noqa: E402
+
+
+def get_config():
+    c = ml_collections.ConfigDict()
+    c.name = "ablation"
+    c.rows = "A,B,C,D,E,F,F_sparse_to_dense"  # comma list of tofjax.models.toformer.ABLATION_ROWS
+    c.seeds = "0,1,2"  # comma list; each seed: its own init, dropout and (trained alone) data order
+    # K > 1: K seeds of a row train in one vmapped step (tofjax.multiseed). They then share the
+    # first seed's data order, so the spread over seeds no longer includes the data order.
+    c.seeds_in_parallel = 1
+    c.reference_row = "A"  # the table's differences are to this row
+    # Protocols of tofjax.evaluate.PROTOCOLS scored for every row, and the SLAM table's for slam_rows
+    # (shi_tomasi / no_ba need the maps of `make-data --slam_variants shi_tomasi,no_ba`).
+    c.protocols = "tof_visual,tof"
+    c.slam_rows = "F"
+    c.slam_protocols = "tof_visual,shi_tomasi,no_ba,slam50,slam20,slam0"
+    c.baselines = "nearest,idw"  # classical fills scored beside the model (tofjax.baselines)
+    c.eval_split = "test"
+    c.eval_max_batches = -1  # -1: the whole split
+    c.paper_tables = ""  # "": ../shared/reference/PAPER_TABLES.md beside the repository
+
+    # The training config of every cell (laser_tof.py, scaled to a CPU): the paper trains the
+    # ablation on ToF&Visual input, so do the cells; loss and optimiser are the paper's.
+    c.train = t = base_config()
+    t.name = "ablation_sweep"
+    t.data.root = "data/synth_ablation"
+    t.data.height, t.data.width, t.data.num_points = 48, 64, 128
+    t.data.input_mode = "tof_visual"
+    t.batch_size = 4
+    t.eval_batch_size = 4
+    t.steps_per_epoch = 25  # fixed, so that the schedule does not depend on the dataset's size
+    t.num_epochs = 8  # 200 steps
+    t.optim.learning_rate = 5e-4
+    t.optim.warmup_epochs = 0.5
+    t.optim.decay_epochs = (5, 7)  # the paper's boundaries scaled from 80 to 8 epochs
+    t.loss.scale_weights = ((0, 0.8, 0.16, 0.04), (6, 0.9, 0.08, 0.02), (7, 1.0, 0.0, 0.0))
+    t.eval_every_epochs = 0  # no validation while training: the sweep scores every cell after it
+    t.log_every_steps = 25
+    t.keep_checkpoints = 1
+    t.keep_best = 0
+    return c

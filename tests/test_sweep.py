@@ -1,0 +1,92 @@
+"""`tofjax sweep`: a 2 rows x 2 seeds x 2 steps sweep on the real model, run twice (the rerun
+skips every cell and compiles nothing); the results files; the paper's numbers it reads."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from standin import REPO, load_config
+
+SWEEP_CONFIG = os.path.join(REPO, "experiments", "configs", "sweeps", "ablation.py")
+
+
+def _sweep(workdir, data, cache, *extra):
+    env = {**os.environ, "PYTHONPATH": REPO, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    args = [sys.executable, "-m", "tofjax", "sweep", "--config", SWEEP_CONFIG, "--workdir", str(workdir),
+            "--config.rows=A,B", "--config.seeds=0,1", "--config.protocols=tof_visual", "--config.slam_rows=",
+            f"--config.train.data.root={data}", "--config.train.data.num_points=32",
+            "--config.train.batch_size=2", "--config.train.eval_batch_size=2",
+            "--config.train.num_train_steps=2", "--config.train.steps_per_epoch=2", *extra]
+    return subprocess.run(args, env=env, cwd=REPO, capture_output=True, text=True, timeout=900)
+
+
+def _cache_entries(cache):
+    return sorted(os.listdir(cache)) if os.path.isdir(cache) else []
+
+
+@pytest.mark.slow
+def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_dataset, tmp_path):
+    workdir, cache = tmp_path / "sweep", tmp_path / "xla"
+    first = _sweep(workdir, tiny_dataset, cache)
+    assert first.returncode == 0, first.stderr[-3000:]
+    lines = [line for line in first.stdout.splitlines() if line.startswith("tofjax sweep: [")]
+    assert [line.split(":")[1].strip() for line in lines] == [
+        "[1/4] row A seed 0", "[2/4] row A seed 1", "[3/4] row B seed 0", "[4/4] row B seed 1"]
+    assert all("elapsed" in line and "ETA" in line and "trained" in line for line in lines)
+    assert "compiling the train step" in first.stderr
+    entries = _cache_entries(cache)
+    assert entries  # the first run filled the persistent cache
+    with open(workdir / "results.json") as f:
+        results = json.load(f)
+    assert [r["row"] for r in results["rows"]] == ["A", "B"]
+    a, b = results["rows"]
+    assert a["protocols"]["tof_visual"]["rmse"]["n"] == 2 and a["protocols"]["tof_visual"]["rmse"]["std"] >= 0
+    assert b["diff_to_reference"]["tof_visual"]["rmse"]["mean"] == pytest.approx(
+        b["protocols"]["tof_visual"]["rmse"]["mean"] - a["protocols"]["tof_visual"]["rmse"]["mean"])
+    assert a["parameters"] < b["parameters"] and a["paper"]["rmse_mm"] == 957.15 and b["paper"]["rel"] == 0.0526
+    assert set(results["baselines"]["tof_visual"]) == {"nearest", "idw"}
+    for seed in (0, 1):  # each cell is an ordinary run folder, trained to the end
+        cell = workdir / "A" / f"seed_{seed}"
+        assert (cell / "checkpoints" / "2").is_dir() and (cell / "cell.json").exists()
+    md = (workdir / "results.md").read_text()
+    assert "| A |" in md and "| B |" in md and "nearest fill" in md and "957.15" in md
+    assert (workdir / "results.png").stat().st_size > 0
+    assert (workdir / "results.csv").read_text().count("\n") == 3  # header + 2 rows x 1 protocol
+
+    second = _sweep(workdir, tiny_dataset, cache)
+    assert second.returncode == 0, second.stderr[-3000:]
+    lines = [line for line in second.stdout.splitlines() if line.startswith("tofjax sweep: [")]
+    assert len(lines) == 4 and all("finished before, skipped" in line for line in lines)
+    assert "compiling" not in second.stderr + second.stdout
+    assert _cache_entries(cache) == entries  # nothing new was compiled (nor loaded and re-stored)
+    with open(workdir / "results.json") as f:
+        again = json.load(f)
+    assert again["rows"] == results["rows"]
+
+
+def test_sweep_config_errors_are_one_line(tmp_path, capsys):
+    from tofjax.commands import sweep as sweep_cmd
+
+    assert sweep_cmd.main(["--config", SWEEP_CONFIG, "--workdir", str(tmp_path), "--config.rows=A,Q"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "unknown row 'Q'" in err
+    assert sweep_cmd.main(["--config", SWEEP_CONFIG, "--workdir", str(tmp_path),
+                           f"--config.train.data.root={tmp_path / 'none'}"]) == 2
+    assert "no such folder" in capsys.readouterr().err
+
+
+def test_paper_numbers_are_read_from_the_tables(shared_dir):
+    from tofjax import sweep
+
+    cfg = load_config("sweeps/ablation")
+    tables = sweep.paper_tables(cfg)
+    assert tables["ablation"]["F"] == {"rmse_mm": 924.07, "rel": 0.0501, "gflops": 507.49}
+    assert tables["ablation"]["F_sparse_to_dense"]["rmse_mm"] == 974.32
+    assert sorted(tables["ablation"]) == ["A", "B", "C", "D", "E", "F", "F_sparse_to_dense"]
+    slam = {v["protocol"]: v["rmse_mm"] for v in tables["slam"].values()}
+    assert slam == {"tof_visual": 924.07, "shi_tomasi": 1025.37, None: 1000.62, "no_ba": 1068.61,
+                    "slam50": 946.88, "slam20": 974.10, "slam0": 1024.08}

@@ -1,0 +1,37 @@
+"""`tofjax sweep --config S --workdir W [--config.x=...]`: rows x seeds, trained and evaluated, one table.
+
+S is a sweep config (experiments/configs/sweeps/ablation.py): rows, seeds, the training config
+every cell shares (`--config.train.FIELD=VALUE`), protocols, seeds_in_parallel. Each cell trains
+and is evaluated in W/<row>/seed_<s>/; finished cells are skipped, interrupted ones resume.
+Results: W/results.{md,json,csv,png}. One progress line per cell (i/n, row, seed, elapsed, ETA).
+XLA programs are kept in the persistent compilation cache (TOFJAX_COMPILATION_CACHE=DIR or =off),
+so a network compiles once for all its seeds and a rerun compiles nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+import shlex
+import sys
+
+from tofjax.commands.common import one_line_errors, parse, require
+
+
+def _define(fv):
+    from absl import flags
+
+    flags.DEFINE_string("workdir", None, "sweep folder: one run folder per cell, and the results", flag_values=fv)
+    flags.DEFINE_bool("progress", False, "a progress bar per training and evaluation (the per-cell lines always show)",
+                      flag_values=fv)
+
+
+@one_line_errors("tofjax sweep")
+def main(argv: list[str]) -> int:
+    fv = parse("tofjax sweep", argv, _define, with_config=True, doc=__doc__)
+    require(fv, "workdir")
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from tofjax import sweep
+
+    command = shlex.join(["tofjax", "sweep", *argv])
+    sweep.run_sweep(fv.config, fv.workdir, progress=fv.progress, command=command)
+    return 0

@@ -1,0 +1,571 @@
+"""Ablation sweeps: rows x seeds, each cell trained then evaluated in its own run folder, one table.
+
+A sweep config (experiments/configs/sweeps/ablation.py) names the rows (tofjax.models.toformer.
+ABLATION_ROWS), the seeds, the training config every cell shares (`train`, any field
+overridable), the evaluation protocols, and `seeds_in_parallel`. `run_sweep(config, workdir)`:
+
+    WORKDIR/<row>/seed_<s>/          an ordinary `tofjax train` run folder, plus cell.json when
+                                     the cell is finished (its config and scores)
+    WORKDIR/<row>/seeds_<a>_<b>_..   with seeds_in_parallel > 1: the group's stacked checkpoints
+                                     while it trains (tofjax.multiseed)
+    WORKDIR/results.{json,csv,md}    mean +- std over seeds per row and protocol, and the plot
+    WORKDIR/results.png
+
+A finished cell (cell.json written under the same config and protocols) is skipped; an
+interrupted one resumes from its checkpoint (a group from its stacked checkpoint). A rerun of a
+finished sweep runs no network at all, so compiles nothing; across cells the persistent
+compilation cache (tofjax.commands.common.enable_compilation_cache) means a network compiles once.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import re
+import sys
+import time
+from typing import Callable
+
+import ml_collections
+import numpy as np
+
+# Metrics of the table: (key in the metric dicts, label, factor from internal units).
+TABLE_METRICS = (("rmse", "RMSE (mm)", 1000.0), ("mae", "MAE (mm)", 1000.0), ("rel", "REL", 1.0))
+CELL_FILE = "cell.json"
+TRAIN_TIME_FILE = "sweep_train_time.json"
+COSTS_FILE = "costs.json"
+# The cost columns: the paper's size, so that the GFLOPs compare with its table.
+COST_SIZE = (480, 640, 2000)
+
+
+# -- the cells --
+
+def parse_list(value, field: str, kind=str) -> list:
+    """"A,B" / ("A", "B") -> ["A", "B"] (kind applied); one-line ValueError naming the field."""
+    items = [v.strip() for v in value.split(",")] if isinstance(value, str) else list(value)
+    items = [v for v in items if v != ""]
+    try:
+        return [kind(v) for v in items]
+    except (TypeError, ValueError):
+        raise ValueError(f"config.{field}={value!r}: expected a comma list of {kind.__name__}") from None
+
+
+def row_names(config) -> list[str]:
+    from tofjax.models.toformer import ABLATION_ROWS
+
+    by_upper = {name.upper(): name for name in ABLATION_ROWS}
+    rows = []
+    for r in parse_list(config.rows, "rows"):
+        if r.upper() not in by_upper:
+            raise ValueError(f"config.rows: unknown row {r!r}; use {', '.join(ABLATION_ROWS)}")
+        rows.append(by_upper[r.upper()])
+    if not rows or len(set(rows)) != len(rows):
+        raise ValueError(f"config.rows={config.rows!r}: need distinct rows")
+    return rows
+
+
+def seed_list(config) -> list[int]:
+    seeds = parse_list(config.seeds, "seeds", int)
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"config.seeds={config.seeds!r}: need distinct integer seeds")
+    return seeds
+
+
+def protocols_of(config, row: str) -> list[str]:
+    """The row's protocols: config.protocols, plus config.slam_protocols for the config.slam_rows."""
+    from tofjax.evaluate import PROTOCOLS
+
+    protocols = parse_list(config.protocols, "protocols")
+    if row in parse_list(config.slam_rows, "slam_rows"):
+        protocols += [p for p in parse_list(config.slam_protocols, "slam_protocols") if p not in protocols]
+    for p in protocols:
+        if p not in PROTOCOLS:
+            raise ValueError(f"config.protocols / slam_protocols: unknown protocol {p!r}; use {', '.join(PROTOCOLS)}")
+    return protocols
+
+
+def cell_config(config, row: str, seed: int) -> ml_collections.ConfigDict:
+    """The training config of one cell: config.train with the row's switches and the seed."""
+    from tofjax.models.toformer import ABLATION_ROWS
+
+    c = ml_collections.ConfigDict(config.train.to_dict())
+    for key, value in ABLATION_ROWS[row].items():
+        if key not in c.model:
+            raise ValueError(f"config.train.model: no field {key!r} for row {row}'s switch")
+        c.model[key] = value
+    c.name = f"{config.name}_{row}_seed{seed}"
+    c.seed = int(seed)
+    return c
+
+
+def cell_workdir(workdir: str, row: str, seed: int) -> str:
+    return os.path.join(workdir, row, f"seed_{seed}")
+
+
+def group_workdir(workdir: str, row: str, seeds) -> str:
+    return os.path.join(workdir, row, "seeds_" + "_".join(str(s) for s in seeds))
+
+
+def total_steps(config) -> int:
+    from tofjax import train
+
+    if config.num_train_steps > 0:
+        return int(config.num_train_steps)
+    return int(config.num_epochs * train.resolve_steps_per_epoch(config))
+
+
+def trained_step(workdir: str) -> int | None:
+    """The newest checkpoint step of a run folder, None if it has none."""
+    from tofjax import checkpointing
+
+    if not os.path.isdir(checkpointing.checkpoint_dir(workdir)):
+        return None
+    manager = checkpointing.make_manager(workdir, read_only=True)
+    try:
+        return manager.latest_step()
+    finally:
+        manager.close()
+
+
+def finished_cell(workdir: str, config, protocols) -> dict | None:
+    """cell.json of a cell finished under this very config with these protocols, else None."""
+    from tofjax import checkpointing
+
+    path = os.path.join(workdir, CELL_FILE)
+    if not os.path.exists(path):
+        return None
+    with open(path, encoding="utf-8") as f:
+        cell = json.load(f)
+    if checkpointing.config_changes(cell.get("config", {}), config, ignore=frozenset()):
+        return None
+    if not set(protocols) <= set(cell.get("results", {})):
+        return None
+    return cell
+
+
+def _write_json(path: str, obj) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+    os.replace(tmp, path)
+
+
+def _read_json(path: str, default=None):
+    if not os.path.exists(path):
+        return default
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+# -- one cell: train, evaluate --
+
+def train_cell(config, workdir: str, progress: bool) -> float:
+    """Train (or resume) one cell alone; returns this call's wall seconds, also accumulated in
+    WORKDIR/sweep_train_time.json (an interrupted process loses the part it did not record)."""
+    from tofjax import train
+
+    start = time.perf_counter()
+    train.train_and_evaluate(config, workdir, progress=progress)
+    seconds = time.perf_counter() - start
+    _add_train_time(workdir, seconds, "alone")
+    return seconds
+
+
+def _add_train_time(workdir: str, seconds: float, how: str, group: list | None = None) -> None:
+    path = os.path.join(workdir, TRAIN_TIME_FILE)
+    old = _read_json(path, {"seconds": 0.0})
+    _write_json(path, {"seconds": float(old["seconds"]) + float(seconds), "how": how, "group": group})
+
+
+def evaluate_cell(workdir: str, config, protocols, sweep_config) -> dict:
+    """Scores of the cell's final checkpoint: {protocol: {method: {metric: value}}} (internal
+    units: metres, REL as a fraction)."""
+    from tofjax import evaluate
+
+    methods = ("model",) + tuple(parse_list(sweep_config.baselines, "baselines"))
+    summary = evaluate.evaluate_workdir(workdir, split=sweep_config.eval_split, protocols=protocols,
+                                        checkpoint="latest", methods=methods,
+                                        max_batches=sweep_config.eval_max_batches, num_panels=0,
+                                        progress=False)
+    return {p: {m: {k: float(v) for k, v in r["metrics"].items()} for m, r in item["results"].items()}
+            for p, item in summary.items()}
+
+
+# -- the sweep --
+
+def check_inputs(config, rows) -> None:
+    """Before any training: every protocol's inputs exist (one-line DataError otherwise)."""
+    from tofjax import evaluate
+    from tofjax.data.laser_tof import DataError
+
+    train_cfg = config.train
+    if not os.path.isdir(train_cfg.data.root):
+        raise DataError(f"config.train.data.root={train_cfg.data.root!r}: no such folder "
+                        "(write one with `tofjax make-data`)")
+    needed = sorted({p for r in rows for p in protocols_of(config, r)})
+    for p in needed:
+        reason = evaluate.missing_inputs(train_cfg, config.eval_split, p)
+        if reason:
+            raise DataError(f"protocol {p}: {reason}")
+
+
+def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[[str], None] | None = None,
+              progress: bool = False, command: str = "") -> dict:
+    """Run every cell not finished yet (module doc) and write the results. Returns results.json's
+    content. say: where the progress lines go (default: stdout); command: recorded in the results."""
+    say = say or (lambda line: print(line, flush=True))
+    rows, seeds = row_names(config), seed_list(config)
+    k = int(config.seeds_in_parallel)
+    if k < 1:
+        raise ValueError(f"config.seeds_in_parallel={k}: must be >= 1")
+    check_inputs(config, rows)
+    os.makedirs(workdir, exist_ok=True)
+    cells = [(r, s) for r in rows for s in seeds]
+    n = len(cells)
+    t0 = time.perf_counter()
+    ran = {"cells": 0, "seconds": 0.0}  # cells worked on in this process, for the ETA
+    index = {c: i + 1 for i, c in enumerate(cells)}
+    results = {}
+
+    def line(cell, text):
+        elapsed = time.perf_counter() - t0
+        left = sum(1 for c in cells if c not in results)
+        eta = (ran["seconds"] / ran["cells"] * left) if ran["cells"] else None
+        say(f"tofjax sweep: [{index[cell]}/{n}] row {cell[0]} seed {cell[1]}: {text}; "
+            f"elapsed {_hms(elapsed)}, ETA {_hms(eta) if eta is not None else '?'}")
+
+    for row in rows:
+        protocols = protocols_of(config, row)
+        todo = []
+        for s in seeds:
+            cfg, wd = cell_config(config, row, s), cell_workdir(workdir, row, s)
+            done = finished_cell(wd, cfg, protocols)
+            if done is not None:
+                results[(row, s)] = done
+                line((row, s), "finished before, skipped")
+            else:
+                todo.append(s)
+        # Training: alone, or in groups of k seeds side by side.
+        total = total_steps(cell_config(config, row, seeds[0])) if todo else 0
+        untrained = [s for s in todo if trained_step(cell_workdir(workdir, row, s)) != total]
+        if k > 1:
+            for g in range(0, len(untrained), k):
+                group = untrained[g:g + k]
+                _train_group(config, workdir, row, group, progress)
+        for s in todo:
+            cell = (row, s)
+            cfg, wd = cell_config(config, row, s), cell_workdir(workdir, row, s)
+            start = time.perf_counter()
+            if k == 1 and s in untrained:
+                train_cell(cfg, wd, progress)
+            trained = time.perf_counter() - start
+            t_eval = time.perf_counter()
+            scores = evaluate_cell(wd, cfg, protocols, config)
+            evaluated = time.perf_counter() - t_eval
+            timing = _read_json(os.path.join(wd, TRAIN_TIME_FILE), {})
+            cell_result = {"row": row, "seed": s, "workdir": os.path.abspath(wd), "step": trained_step(wd),
+                           "config": json.loads(cfg.to_json_best_effort()), "results": scores,
+                           "train_seconds": timing.get("seconds"), "trained": timing.get("how"),
+                           "group": timing.get("group"), "eval_seconds": evaluated}
+            _write_json(os.path.join(wd, CELL_FILE), cell_result)
+            results[cell] = cell_result
+            side = s in untrained and timing.get("how") == "side by side"
+            ran["cells"] += 1
+            ran["seconds"] += ((timing.get("seconds") or 0.0) if side or k > 1 and s in untrained else trained) + evaluated
+            what = (f"trained side by side with seeds {timing.get('group')} ({timing.get('seconds', 0):.0f} s "
+                    "per seed)" if side else
+                    f"trained {timing.get('seconds', 0):.0f} s" if s in untrained else "already trained")
+            line(cell, f"{what}, evaluated {evaluated:.0f} s")
+    summary = summarize(config, workdir, rows, seeds, results)
+    summary["command"] = command
+    write_results(workdir, summary)
+    say(f"tofjax sweep: {n} cells; results in {os.path.join(workdir, 'results.md')} "
+        f"(+ .json, .csv, .png); {_hms(time.perf_counter() - t0)} this run")
+    return summary
+
+
+def _train_group(config, workdir: str, row: str, group: list[int], progress: bool) -> None:
+    """Seeds `group` of `row` side by side; each seed's train time is the group's / len(group)."""
+    from tofjax import multiseed
+
+    start = time.perf_counter()
+    if len(group) == 1:  # a group of one is an ordinary run
+        s = group[0]
+        train_cell(cell_config(config, row, s), cell_workdir(workdir, row, s), progress)
+        return
+    base = cell_config(config, row, group[0])
+    multiseed.train_seeds_in_parallel(base, group, group_workdir(workdir, row, group),
+                                      [cell_workdir(workdir, row, s) for s in group], progress=progress)
+    seconds = time.perf_counter() - start
+    for s in group:
+        _add_train_time(cell_workdir(workdir, row, s), seconds / len(group), "side by side", group)
+
+
+def _hms(seconds: float | None) -> str:
+    if seconds is None or not math.isfinite(seconds):
+        return "?"
+    s = int(round(seconds))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m{s % 60:02d}s" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+# -- the table --
+
+def _stats(values: list[float]) -> dict:
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], np.float64)
+    if len(v) == 0:
+        return {"mean": None, "std": None, "n": 0, "values": []}
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0, "n": int(len(v)),
+            "values": [float(x) for x in v]}
+
+
+def row_cost(row: str, workdir: str) -> dict:
+    """Parameters and GFLOPs at 640x480 of a row (traced once, then kept in WORKDIR/costs.json)."""
+    from tofjax.models.toformer import ABLATION_ROWS, model_config
+
+    path = os.path.join(workdir, COSTS_FILE)
+    costs = _read_json(path, {})
+    key = f"{row}@{COST_SIZE[0]}x{COST_SIZE[1]}x{COST_SIZE[2]}"
+    if key not in costs:
+        from tofjax.flops import model_cost
+
+        cfg = model_config()
+        cfg.update(ABLATION_ROWS[row])
+        costs[key] = model_cost(cfg, *COST_SIZE)
+        _write_json(path, costs)
+    return costs[key]
+
+
+def summarize(config, workdir: str, rows: list[str], seeds: list[int], results: dict) -> dict:
+    """results.json's content: per row and protocol mean/std over seeds, difference to the
+    reference row (and whether it exceeds the seed spread), costs, train time, the paper's."""
+    from tofjax.models.toformer import ABLATION_ROWS
+
+    paper = paper_tables(config)
+    ref = config.reference_row if config.reference_row in rows else rows[0]
+    out_rows, baselines = [], {}
+    for row in rows:
+        cells = [results[(row, s)] for s in seeds]
+        entry = {"row": row, "switches": ABLATION_ROWS[row], **row_cost(row, workdir),
+                 "seeds": seeds, "train_seconds": _stats([c.get("train_seconds") for c in cells]),
+                 "trained": sorted({c.get("trained") or "?" for c in cells}),
+                 "paper": paper.get("ablation", {}).get(row, {}), "protocols": {}}
+        for p in protocols_of(config, row):
+            entry["protocols"][p] = {m: _stats([c["results"][p]["model"][m] for c in cells])
+                                     for m, _, _ in TABLE_METRICS}
+            for method, scores in cells[0]["results"][p].items():
+                if method != "model":  # the same inputs for every cell: taken from the first seed
+                    baselines.setdefault(p, {})[method] = {m: scores[m] for m, _, _ in TABLE_METRICS}
+        out_rows.append(entry)
+    by_row = {e["row"]: e for e in out_rows}
+    for e in out_rows:
+        for p, stats in e["protocols"].items():
+            base = by_row[ref]["protocols"].get(p)
+            e.setdefault("diff_to_reference", {})[p] = {m: _difference(stats[m], base[m]) if base else None
+                                                        for m, _, _ in TABLE_METRICS}
+    slam = {row: by_row[row]["protocols"] for row in parse_list(config.slam_rows, "slam_rows") if row in by_row}
+    return {"name": config.name, "reference_row": ref, "rows": out_rows, "baselines": baselines,
+            "slam": slam, "paper_slam": paper.get("slam", {}), "seeds": seeds,
+            "sweep_config": json.loads(config.to_json_best_effort()),
+            "cells": [results[(r, s)] for r in rows for s in seeds]}
+
+
+def _difference(a: dict, b: dict) -> dict | None:
+    """a - b of two rows' seed means; exceeds_spread: |a - b| > std_a + std_b (both over seeds)."""
+    if a["mean"] is None or b["mean"] is None:
+        return None
+    d = a["mean"] - b["mean"]
+    return {"mean": d, "exceeds_spread": bool(abs(d) > (a["std"] or 0.0) + (b["std"] or 0.0))}
+
+
+# -- the paper's numbers, read from PAPER_TABLES.md --
+
+# SLAM-table label in PAPER_TABLES.md -> our protocol (SuperPoint-SLAM has none: no weights offline).
+PAPER_SLAM_ROWS = {"ORB-SLAM3": "tof_visual", "VINS-Mono": "shi_tomasi", "SuperPoint-SLAM": None,
+                   "no backend optimisation": "no_ba", "tracking degradation, 50% visual points": "slam50",
+                   "tracking degradation, 20% visual points": "slam20", "no SLAM input (0% visual points)": "slam0"}
+
+
+def default_paper_tables() -> str:
+    """../shared/reference/PAPER_TABLES.md beside the repository this package lives in."""
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    return os.path.join(os.path.dirname(here), "shared", "reference", "PAPER_TABLES.md")
+
+
+def paper_tables(config) -> dict:
+    """{"ablation": {row: {"rmse_mm", "rel"}}, "slam": {label: {"protocol", "rmse_mm", "mae_mm"}}}
+    from the paper's tables file (config.paper_tables, "" = default_paper_tables()); {} and a
+    warning if it is missing."""
+    path = config.paper_tables or default_paper_tables()
+    if not os.path.exists(path):
+        print(f"tofjax sweep: warning: {path}: not found; the paper's columns stay empty", file=sys.stderr)
+        return {}
+    with open(path, encoding="utf-8") as f:
+        text = f.read()
+    out: dict = {"ablation": {}, "slam": {}}
+    for m in re.finditer(r"^\| ([A-F]) \|(?: [^|]+ \|){4} ([\d.]+) \| ([\d.]+) \| ([\d.]+) \|$", text, re.M):
+        out["ablation"][m.group(1)] = {"rmse_mm": float(m.group(2)), "rel": float(m.group(3)),
+                                       "gflops": float(m.group(4))}
+    m = re.search(r"^\| sparse-to-dense \(w/o JPP\)[^|]*\| ([\d.]+) \|$", text, re.M)
+    if m:
+        out["ablation"]["F_sparse_to_dense"] = {"rmse_mm": float(m.group(1)), "rel": None}
+    for label, protocol in PAPER_SLAM_ROWS.items():
+        m = re.search(rf"^\| {re.escape(label)} \|[^|]*\| ([\d.]+) \| ([\d.]+) \|$", text, re.M)
+        if m:
+            out["slam"][label] = {"protocol": protocol, "rmse_mm": float(m.group(1)), "mae_mm": float(m.group(2))}
+    if len(out["ablation"]) < 7:
+        print(f"tofjax sweep: warning: {path}: found the paper's numbers for rows "
+              f"{sorted(out['ablation'])} only", file=sys.stderr)
+    return out
+
+
+# -- writing --
+
+def _fmt(stats: dict | None, factor: float, digits: int) -> str:
+    if not stats or stats["mean"] is None:
+        return "-"
+    return f"{stats['mean'] * factor:.{digits}f} ± {stats['std'] * factor:.{digits}f}"
+
+
+def _fmt_diff(diff: dict | None, factor: float, digits: int) -> str:
+    if not diff:
+        return "-"
+    return f"{diff['mean'] * factor:+.{digits}f}{' *' if diff['exceeds_spread'] else ''}"
+
+
+def _switches(sw: dict) -> tuple[str, str, str]:
+    yes = lambda flag: "yes" if flag else "-"  # noqa: E731
+    three_d = yes(sw["use_branch3d"])
+    if sw["use_branch3d"] and sw["branch3d_interaction"] != "jpp":
+        three_d = sw["branch3d_interaction"].replace("_", "-")
+    return yes(sw["use_dyspn"]), yes(sw["use_stage0_lgfi"]), three_d
+
+
+DIGITS = {"rmse": 1, "mae": 1, "rel": 4}
+
+
+def markdown(summary: dict) -> str:
+    ref = summary["reference_row"]
+    n = len(summary["seeds"])
+    lines = [f"# Sweep `{summary['name']}`: {len(summary['rows'])} rows x {n} seeds", ""]
+    protocols = []
+    for e in summary["rows"]:
+        protocols += [p for p in e["protocols"] if p not in protocols]
+    main = [p for p in protocols if all(p in e["protocols"] for e in summary["rows"])]
+    for p in main:
+        lines += [f"## Protocol `{p}`", "",
+                  "| row | SPN | MXCA | 3D | RMSE (mm) | Δ RMSE vs " + ref + " | MAE (mm) | REL | Δ REL vs " + ref
+                  + " | params | GFLOPs 640x480 | train s / seed | paper RMSE | paper REL |",
+                  "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for e in summary["rows"]:
+            st, diff = e["protocols"][p], e.get("diff_to_reference", {}).get(p) or {}
+            spn, mxca, three_d = _switches(e["switches"])
+            pap = e.get("paper") or {}
+            lines.append(
+                f"| {e['row']} | {spn} | {mxca} | {three_d} | {_fmt(st['rmse'], 1000, 1)} | "
+                f"{_fmt_diff(diff.get('rmse'), 1000, 1) if e['row'] != ref else '-'} | {_fmt(st['mae'], 1000, 1)} | "
+                f"{_fmt(st['rel'], 1, 4)} | {_fmt_diff(diff.get('rel'), 1, 4) if e['row'] != ref else '-'} | "
+                f"{e['parameters']:,} | {e['gflops_paper_convention']:.2f} | "
+                f"{_fmt(e['train_seconds'], 1, 0)} | {pap.get('rmse_mm', '-') or '-'} | {pap.get('rel') or '-'} |")
+        for method, scores in sorted(summary["baselines"].get(p, {}).items()):
+            lines.append(f"| {method} fill | | | | {scores['rmse'] * 1000:.1f} | | {scores['mae'] * 1000:.1f} | "
+                         f"{scores['rel']:.4f} | | | | | | |")
+        lines.append("")
+    lines += [f"Mean ± standard deviation over the {n} seeds {summary['seeds']}. Δ: row mean minus row "
+              f"{ref}'s mean; `*` marks a difference larger than the sum of the two rows' seed standard "
+              "deviations (a crude test: anything without `*` is within the spread over seeds). "
+              "GFLOPs in the paper's convention at 640x480 with 2000 points (tofjax.flops), whatever "
+              "size was trained. Train s / seed: wall time of training; with seeds side by side the "
+              "group's time divided by its seeds. Paper: PAPER_TABLES.md (LASER-ToF, 640x480, "
+              "ToF&Visual input), not comparable in absolute value with a synthetic run.", ""]
+    for row, stats in summary["slam"].items():
+        lines += [f"## SLAM table, row {row} (zero-shot, one checkpoint per seed)", "",
+                  "| paper's SLAM / behaviour | protocol | RMSE (mm) | MAE (mm) | REL | paper RMSE | paper MAE |",
+                  "|---|---|---:|---:|---:|---:|---:|"]
+        shown = set()
+        for label, pap in summary["paper_slam"].items():
+            p = pap["protocol"]
+            if p is None:
+                lines.append(f"| {label} | (none: SuperPoint needs learned weights, not available offline) "
+                             f"| - | - | - | {pap['rmse_mm']} | {pap['mae_mm']} |")
+                continue
+            if p in stats:
+                shown.add(p)
+                lines.append(f"| {label} | {p} | {_fmt(stats[p]['rmse'], 1000, 1)} | {_fmt(stats[p]['mae'], 1000, 1)} "
+                             f"| {_fmt(stats[p]['rel'], 1, 4)} | {pap['rmse_mm']} | {pap['mae_mm']} |")
+        for p, st in stats.items():
+            if p not in shown:
+                lines.append(f"| - | {p} | {_fmt(st['rmse'], 1000, 1)} | {_fmt(st['mae'], 1000, 1)} | "
+                             f"{_fmt(st['rel'], 1, 4)} | - | - |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_csv(path: str, summary: dict) -> None:
+    ref = summary["reference_row"]
+    header = ["row", "protocol", "use_dyspn", "use_stage0_lgfi", "use_branch3d", "branch3d_interaction", "seeds"]
+    for m, _, _ in TABLE_METRICS:
+        header += [f"{m}_mean", f"{m}_std", f"{m}_diff_to_{ref}", f"{m}_diff_exceeds_spread"]
+    header += ["parameters", "gflops_640x480", "train_seconds_mean", "paper_rmse_mm", "paper_rel"]
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for e in summary["rows"]:
+            sw = e["switches"]
+            for p, st in e["protocols"].items():
+                diff = e.get("diff_to_reference", {}).get(p) or {}
+                out = [e["row"], p, sw["use_dyspn"], sw["use_stage0_lgfi"], sw["use_branch3d"],
+                       sw["branch3d_interaction"], st["rmse"]["n"]]
+                for m, _, factor in TABLE_METRICS:
+                    d = diff.get(m)
+                    out += [_scaled(st[m]["mean"], factor), _scaled(st[m]["std"], factor),
+                            _scaled(d["mean"], factor) if d else "", d["exceeds_spread"] if d else ""]
+                pap = e.get("paper") or {}
+                out += [e["parameters"], round(e["gflops_paper_convention"], 3),
+                        _scaled(e["train_seconds"]["mean"], 1.0), pap.get("rmse_mm", ""), pap.get("rel") or ""]
+                w.writerow(out)
+
+
+def _scaled(value, factor):
+    return "" if value is None else round(value * factor, 6)
+
+
+def bar_chart(path: str, summary: dict) -> None:
+    """RMSE per row (mean, error bar = std over seeds), one bar per protocol, nearest/IDW as lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = summary["rows"]
+    protocols = [p for p in rows[0]["protocols"] if all(p in e["protocols"] for e in rows)]
+    width = 0.8 / max(len(protocols), 1)
+    fig, ax = plt.subplots(figsize=(1.3 * len(rows) + 3, 4.2))
+    x = np.arange(len(rows))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for j, p in enumerate(protocols):
+        means = [(e["protocols"][p]["rmse"]["mean"] or np.nan) * 1000 for e in rows]
+        stds = [(e["protocols"][p]["rmse"]["std"] or 0.0) * 1000 for e in rows]
+        ax.bar(x + (j - (len(protocols) - 1) / 2) * width, means, width, yerr=stds, capsize=3,
+               label=f"model, {p}", color=colours[j % len(colours)])
+        for k, (method, scores) in enumerate(sorted(summary["baselines"].get(p, {}).items())):
+            ax.axhline(scores["rmse"] * 1000, color=colours[j % len(colours)], lw=1,
+                       ls=("--", ":", "-.")[k % 3], label=f"{method} fill, {p}")
+    ax.set_xticks(x, [e["row"].replace("_", "\n") for e in rows])
+    ax.set_ylabel("RMSE (mm)")
+    ax.set_title(f"{summary['name']}: mean ± std over seeds {summary['seeds']}")
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_results(workdir: str, summary: dict) -> dict:
+    paths = {ext: os.path.join(workdir, f"results.{ext}") for ext in ("json", "csv", "md", "png")}
+    _write_json(paths["json"], summary)
+    write_csv(paths["csv"], summary)
+    with open(paths["md"], "w", encoding="utf-8") as f:
+        f.write(markdown(summary) + "\n")
+    bar_chart(paths["png"], summary)
+    return paths
