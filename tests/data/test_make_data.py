@@ -125,3 +125,34 @@ def test_show_sample_of_a_tof_only_folder(tiny_dataset, tmp_path, capsys):
     assert cli(["show-sample", str(root), "--index", "0", "--out", str(out)]) == 0
     assert "no ToF&Visual map" in capsys.readouterr().err
     assert cv2.imread(str(out)).shape[1] == 4 * 64
+
+
+def test_slam_variants_for_the_slam_table(tiny_dataset, tmp_path):
+    from tofjax import evaluate
+    from tofjax.data.pipeline import make_loader
+    from standin import load_config
+
+    out = tmp_path / "variants"
+    assert cli(["make-data", "--out", str(out), "--seed", "3", "--sequences", "4", "--frames", "3",
+                "--height", "48", "--width", "64", "--quiet", "--slam_variants", "shi_tomasi,no_ba"]) == 0
+    # The default maps are untouched by the variants: byte-identical to the fixture's.
+    for f in tree(tiny_dataset):
+        assert filecmp.cmp(os.path.join(tiny_dataset, f), out / f, shallow=False), f
+    read = lambda seq, sub: cv2.imread(str(out / seq / sub / "000000.png"), cv2.IMREAD_UNCHANGED)  # noqa: E731
+    seq = "seq000_corridor"
+    tof, orb = read(seq, "sparse"), read(seq, "sparse_visual")
+    shi, no_ba = read(seq, "sparse_visual_shi_tomasi"), read(seq, "sparse_visual_no_ba")
+    only = lambda m: (m > 0) & (tof == 0)  # noqa: E731
+    assert np.array_equal(only(no_ba), only(orb)) and only(orb).any()  # the same ORB points ...
+    assert not np.array_equal(no_ba[only(orb)], orb[only(orb)])        # ... with other depths
+    assert not np.array_equal(only(shi), only(orb))                    # other keypoints
+    assert all(np.array_equal(m[tof > 0], tof[tof > 0]) for m in (shi, no_ba))
+    # The protocols read them; on a folder without them they say where the maps come from.
+    cfg = load_config()
+    cfg.data.root, cfg.data.height, cfg.data.width = str(out), 48, 64
+    batches = {p: next(iter(evaluate.make_eval_loader(cfg, "test", p, make_loader))) for p in ("tof_visual", "no_ba")}
+    assert not np.array_equal(batches["tof_visual"]["sparse_depth"], batches["no_ba"]["sparse_depth"])
+    assert evaluate.missing_inputs(cfg, "test", "shi_tomasi") is None
+    cfg.data.root = tiny_dataset
+    assert "--slam_variants" in evaluate.missing_inputs(cfg, "test", "no_ba")
+    assert cli(["make-data", "--out", str(tmp_path / "bad"), "--slam_variants", "superpoint"]) == 2
