@@ -55,6 +55,7 @@ def get_config():
     t.loss.scale_weights = ((0, 0.8, 0.16, 0.04), (6, 0.9, 0.08, 0.02), (7, 1.0, 0.0, 0.0))
     t.eval_every_epochs = 0  # no validation while training: the sweep scores every cell after it
     t.log_every_steps = 25
+    t.checkpoint_every_steps = 100  # an interrupted cell loses at most this many steps
     t.keep_checkpoints = 1
     t.keep_best = 0
     return c
