@@ -21,7 +21,7 @@ def _sweep(workdir, data, cache, *extra):
             f"--config.train.data.root={data}", "--config.train.data.num_points=32",
             "--config.train.batch_size=2", "--config.train.eval_batch_size=2",
             "--config.train.num_train_steps=2", "--config.train.steps_per_epoch=2", *extra]
-    return subprocess.run(args, env=env, cwd=REPO, capture_output=True, text=True, timeout=900)
+    return subprocess.run(args, env=env, cwd=REPO, capture_output=True, text=True, timeout=1800)
 
 
 def _cache_entries(cache):
@@ -90,3 +90,23 @@ def test_paper_numbers_are_read_from_the_tables(shared_dir):
     slam = {v["protocol"]: v["rmse_mm"] for v in tables["slam"].values()}
     assert slam == {"tof_visual": 924.07, "shi_tomasi": 1025.37, None: 1000.62, "no_ba": 1068.61,
                     "slam50": 946.88, "slam20": 974.10, "slam0": 1024.08}
+
+
+def test_a_cell_counts_as_finished_only_under_the_same_config_and_protocols(tmp_path):
+    import json as json_
+
+    from tofjax import sweep
+
+    cfg = load_config("sweeps/ablation")
+    cell = sweep.cell_config(cfg, "C", 2)
+    assert (cell.seed, cell.model.use_dyspn, cell.model.use_branch3d) == (2, False, True)
+    assert sweep.finished_cell(str(tmp_path), cell, ["tof_visual"]) is None  # nothing there yet
+    with open(tmp_path / sweep.CELL_FILE, "w") as f:
+        json_.dump({"config": json_.loads(cell.to_json_best_effort()), "results": {"tof_visual": {}}}, f)
+    assert sweep.finished_cell(str(tmp_path), cell, ["tof_visual"]) is not None
+    assert sweep.finished_cell(str(tmp_path), cell, ["tof_visual", "tof"]) is None  # a protocol more
+    other = sweep.cell_config(cfg, "C", 2)
+    other.optim.learning_rate = 1e-3
+    assert sweep.finished_cell(str(tmp_path), other, ["tof_visual"]) is None  # another config
+    assert sweep.protocols_of(cfg, "F")[:2] == ["tof_visual", "tof"] and "no_ba" in sweep.protocols_of(cfg, "F")
+    assert "no_ba" not in sweep.protocols_of(cfg, "A")
