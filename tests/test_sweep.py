@@ -54,6 +54,7 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
         assert (cell / "checkpoints" / "2").is_dir() and (cell / "cell.json").exists()
     md = (workdir / "results.md").read_text()
     assert "| A |" in md and "| B |" in md and "nearest fill" in md and "957.15" in md
+    assert "SPN helps in the base model (B better than A)" in md
     assert (workdir / "results.png").stat().st_size > 0
     assert (workdir / "results.csv").read_text().count("\n") == 3  # header + 2 rows x 1 protocol
 

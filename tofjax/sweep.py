@@ -379,6 +379,51 @@ def _difference(a: dict, b: dict) -> dict | None:
     return {"mean": d, "exceeds_spread": bool(abs(d) > (a["std"] or 0.0) + (b["std"] or 0.0))}
 
 
+# -- the paper's claims, checked on the table --
+
+# (claim, better row, worse row): "better" has the lower mean RMSE. From the paper's ablation text.
+PAPER_PAIRS = (
+    ("3D branch helps without MXCA (D better than B)", "D", "B"),
+    ("3D branch helps with MXCA (F better than E)", "F", "E"),
+    ("SPN helps in the base model (B better than A)", "B", "A"),
+    ("SPN helps with MXCA and 3D (F better than C)", "F", "C"),
+    ("MXCA helps without 3D (E better than B)", "E", "B"),
+    ("MXCA helps with 3D (F better than D)", "F", "D"),
+    ("JPP helps (F better than F_sparse_to_dense)", "F", "F_sparse_to_dense"),
+)
+
+
+def paper_checks(summary: dict, protocol: str = "tof_visual") -> list[dict]:
+    """The paper's ordering claims on `protocol`'s RMSE: [{"claim", "holds", "exceeds_spread",
+    "detail"}] for the claims whose rows were run. exceeds_spread: as in _difference."""
+    rmse = {e["row"]: e["protocols"][protocol]["rmse"] for e in summary["rows"] if protocol in e["protocols"]}
+    out = []
+    if not rmse:
+        return out
+    best = min(rmse, key=lambda r: rmse[r]["mean"])
+    if "F" in rmse:
+        out.append({"claim": "F has the lowest RMSE of all rows", "holds": best == "F", "exceeds_spread": None,
+                    "detail": f"lowest: {best} ({rmse[best]['mean'] * 1000:.1f} mm)"})
+    for claim, better, worse in PAPER_PAIRS:
+        if better in rmse and worse in rmse:
+            d = _difference(rmse[better], rmse[worse])
+            out.append({"claim": claim, "holds": d["mean"] < 0, "exceeds_spread": d["exceeds_spread"],
+                        "detail": f"{better} - {worse} = {d['mean'] * 1000:+.1f} mm"})
+    if all(r in rmse for r in "ABCF"):
+        gain_plain = rmse["A"]["mean"] - rmse["B"]["mean"]
+        gain_full = rmse["C"]["mean"] - rmse["F"]["mean"]
+        out.append({"claim": "SPN helps more with MXCA and 3D (C - F larger than A - B)",
+                    "holds": gain_full > gain_plain, "exceeds_spread": None,
+                    "detail": f"C - F = {gain_full * 1000:+.1f} mm, A - B = {gain_plain * 1000:+.1f} mm"})
+    for method, scores in sorted(summary["baselines"].get(protocol, {}).items()):
+        for row in ("F",) if "F" in rmse else ():
+            d = rmse[row]["mean"] - scores["rmse"]
+            out.append({"claim": f"{row} beats {method} fill", "holds": d < 0,
+                        "exceeds_spread": bool(abs(d) > rmse[row]["std"]),
+                        "detail": f"{row} - {method} = {d * 1000:+.1f} mm (seed std {rmse[row]['std'] * 1000:.1f})"})
+    return out
+
+
 # -- the paper's numbers, read from PAPER_TABLES.md --
 
 # SLAM-table label in PAPER_TABLES.md -> our protocol (SuperPoint-SLAM has none: no weights offline).
@@ -479,6 +524,14 @@ def markdown(summary: dict) -> str:
               "size was trained. Train s / seed: wall time of training; with seeds side by side the "
               "group's time divided by its seeds. Paper: PAPER_TABLES.md (LASER-ToF, 640x480, "
               "ToF&Visual input), not comparable in absolute value with a synthetic run.", ""]
+    checks = paper_checks(summary)
+    if checks:
+        lines += ["## The paper's claims on this table (protocol `tof_visual`, RMSE)", "",
+                  "| claim | holds here | beyond the seed spread | |", "|---|---|---|---|"]
+        for c in checks:
+            spread = "-" if c["exceeds_spread"] is None else ("yes" if c["exceeds_spread"] else "no")
+            lines.append(f"| {c['claim']} | {'yes' if c['holds'] else 'no'} | {spread} | {c['detail']} |")
+        lines.append("")
     for row, stats in summary["slam"].items():
         lines += [f"## SLAM table, row {row} (zero-shot, one checkpoint per seed)", "",
                   "| paper's SLAM / behaviour | protocol | RMSE (mm) | MAE (mm) | REL | paper RMSE | paper MAE |",
