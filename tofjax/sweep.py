@@ -345,7 +345,8 @@ def summarize(config, workdir: str, rows: list[str], seeds: list[int], results: 
     paper = paper_tables(config)
     ref = config.reference_row if config.reference_row in rows else rows[0]
     out_rows, baselines = [], {}
-    for row in rows:
+    order = list(ABLATION_ROWS)
+    for row in sorted(rows, key=order.index):  # the table in the paper's order, whatever order ran
         cells = [results[(row, s)] for s in seeds]
         entry = {"row": row, "switches": ABLATION_ROWS[row], **row_cost(row, workdir),
                  "seeds": seeds, "train_seconds": _stats([c.get("train_seconds") for c in cells]),
@@ -368,7 +369,7 @@ def summarize(config, workdir: str, rows: list[str], seeds: list[int], results: 
     return {"name": config.name, "reference_row": ref, "rows": out_rows, "baselines": baselines,
             "slam": slam, "paper_slam": paper.get("slam", {}), "seeds": seeds,
             "sweep_config": json.loads(config.to_json_best_effort()),
-            "cells": [results[(r, s)] for r in rows for s in seeds]}
+            "cells": [results[(r, s)] for r in sorted(rows, key=order.index) for s in seeds]}
 
 
 def _difference(a: dict, b: dict) -> dict | None:
@@ -493,7 +494,8 @@ DIGITS = {"rmse": 1, "mae": 1, "rel": 4}
 def markdown(summary: dict) -> str:
     ref = summary["reference_row"]
     n = len(summary["seeds"])
-    lines = [f"# Sweep `{summary['name']}`: {len(summary['rows'])} rows x {n} seeds", ""]
+    lines = [f"# Sweep `{summary['name']}`: {len(summary['rows'])} rows x {n} seeds", "",
+             f"Command: `{summary.get('command') or '(not recorded)'}`", ""]
     protocols = []
     for e in summary["rows"]:
         protocols += [p for p in e["protocols"] if p not in protocols]
