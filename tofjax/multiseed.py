@@ -57,16 +57,14 @@ def unstack_tree(tree, index: int):
 
 
 def create_stacked_train_state(seeds: Sequence[int], config, model, steps_per_epoch: int):
-    """K TrainStates, initialised one by one with each seed's init key, stacked along axis K.
+    """K TrainStates, initialised one by one with each seed's init key exactly as
+    train.create_train_state does for a single run (one jitted init: compiled once, then loaded
+    from the persistent cache), stacked along a leading axis K.
 
-    The init runs op by op (not jitted, unlike train.create_train_state): in one sweep process
-    the small per-op programs are shared by every row and seed, where a jitted init compiles one
-    whole program per network (minutes on a CPU). The values are those of the jitted init up to
-    float rounding (the random draws are the same).
+    (An op-by-op init was tried: in a fresh process it took 130 s at 48x64 on the 2 shared CPU
+    cores, where the cached jitted init loads in 5-20 s.)
     """
-    batch = train.dummy_batch(config, 1)
-    states = [train.train_state_from_variables(model.init({"params": seed_keys(s)[0]}, batch, train=False),
-                                               config, model, steps_per_epoch) for s in seeds]
+    states = [train.create_train_state(seed_keys(s)[0], config, model, steps_per_epoch) for s in seeds]
     return stack_trees(states)
 
 
@@ -141,7 +139,7 @@ def train_seeds_in_parallel(config: ml_collections.ConfigDict, seeds: Sequence[i
         log.info("resumed the seed group %s at step %d", group_workdir, start)
     else:
         data_it = iter(train_ds)
-        with compiling(f"the initialisation of {len(seeds)} seeds, op by op"):
+        with compiling(f"the model's initialisation ({len(seeds)} seeds)"):
             state = parallel.replicate(create_stacked_train_state(seeds, group_config, model, spe), mesh)
     dropout_bases = parallel.replicate(jnp.stack([seed_keys(s)[1] for s in seeds]), mesh)
     p_step = make_stacked_train_step(model, group_config, spe, mesh)
