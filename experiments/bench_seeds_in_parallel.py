@@ -9,6 +9,10 @@ cache lacks), then both again with the cache warm. The warm pair is the comparis
 time (init, steps, checkpoints; no compile) summed over the seeds, from each cell's
 sweep_train_time.json. Prints a markdown table with the 1-minute load average before and after
 each run, since on a shared machine the other processes' load changes the numbers.
+
+--steps_only instead times the train steps alone in one process, interleaved so that both see
+the same load: K single-seed steps (K separate runs, one after the other) against one
+side-by-side step of K seeds, on the same real batch, after a warm-up call of each.
 """
 
 from __future__ import annotations
@@ -47,6 +51,55 @@ def run(out: str, k: int, args, extra: list[str]) -> dict:
             "load_after": os.getloadavg()[0]}
 
 
+def step_times(args, repeats: int = 5) -> dict:
+    import importlib.util
+
+    import jax
+    import jax.numpy as jnp
+
+    from tofjax import multiseed, parallel, sweep, train
+
+    spec = importlib.util.spec_from_file_location("sweep_cfg", SWEEP)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    sweep_cfg = mod.get_config()
+    sweep_cfg.train.data.root = args.data
+    seeds = list(range(args.seeds))
+    cfg = sweep.cell_config(sweep_cfg, args.row, seeds[0])
+    mesh = parallel.make_mesh()
+    model = train.build_model(cfg)
+    spe = train.resolve_steps_per_epoch(cfg)
+    d = cfg.data
+    loader = train.default_loader_fn()(d.root, d.train_split, batch_size=cfg.batch_size, num_points=d.num_points,
+                                       seed=0, train=True, input_mode=d.input_mode, num_epochs=None,
+                                       drop_remainder=True, **train.data_source_kwargs(cfg))
+    batch = parallel.shard_batch(next(iter(loader)), mesh)
+    weights = jnp.asarray([0.8, 0.16, 0.04], jnp.float32)
+    single = train.make_train_step(model, cfg, spe, mesh)
+    states = [parallel.replicate(train.create_train_state(multiseed.seed_keys(s)[0], cfg, model, spe), mesh)
+              for s in seeds]
+    stacked_step = multiseed.make_stacked_train_step(model, cfg, spe, mesh)
+    stacked = parallel.replicate(multiseed.stack_trees(states), mesh)
+    bases = parallel.replicate(jnp.stack([multiseed.seed_keys(s)[1] for s in seeds]), mesh)
+    # Warm-up: compile (or load from the persistent cache) and run each once.
+    states = [single(st, batch, weights, jax.random.PRNGKey(i))[0] for i, st in enumerate(states)]
+    stacked, m = stacked_step(stacked, batch, weights, bases, jnp.int32(0))
+    jax.block_until_ready((states, m))
+    seq, side = [], []
+    for r in range(repeats):
+        t = time.perf_counter()
+        for i in range(len(seeds)):
+            states[i], m = single(states[i], batch, weights, jax.random.PRNGKey(r))
+        jax.block_until_ready(m)
+        seq.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        stacked, m = stacked_step(stacked, batch, weights, bases, jnp.int32(r + 1))
+        jax.block_until_ready(m)
+        side.append(time.perf_counter() - t)
+    return {"row": args.row, "seeds": len(seeds), "sequential_s": seq, "side_by_side_s": side,
+            "load_avg": os.getloadavg()[0]}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True)
@@ -54,7 +107,18 @@ def main() -> None:
     p.add_argument("--row", default="A")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--steps_only", action="store_true")
     args, extra = p.parse_known_args()
+    if args.steps_only:
+        r = step_times(args)
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "step_times.json"), "w") as f:
+            json.dump(r, f, indent=1)
+        med = lambda v: sorted(v)[len(v) // 2]  # noqa: E731
+        print(f"row {r['row']}, {r['seeds']} seeds: {r['seeds']} sequential single-seed steps "
+              f"{med(r['sequential_s']):.2f} s (median of {len(r['sequential_s'])}), one side-by-side step "
+              f"{med(r['side_by_side_s']):.2f} s; load average {r['load_avg']:.1f}")
+        return
     results = []
     for phase in ("cold", "warm"):
         for k in (args.seeds, 1):
