@@ -255,6 +255,7 @@ COMMAND_ARGS = {  # a valid-looking command line per subcommand
     "train": ["--config", os.path.join(REPO, "experiments", "configs", "synthetic_demo.py")],
     "eval": ["--workdir", "w"], "predict": ["--workdir", "w"], "convert": ["--torch", "t.npz"],
     "bench": [], "demo": [], "parity": ["--state_dict", "s.npz", "--io", "io.npz"],
+    "sweep": ["--config", os.path.join(REPO, "experiments", "configs", "sweeps", "ablation.py")],
 }
 
 
