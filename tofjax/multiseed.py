@@ -6,8 +6,9 @@ What each seed gets, and what it shares:
 - its own initialisation and dropout keys, exactly those of `tofjax train --config.seed=s`
   (`seed_keys`): PRNGKey(s) split into the init key and the dropout base, fold_in(base, step);
 - the *same batches*: one loader, the first seed's (its shuffling, augmentation and point
-  subsampling). So the first seed of a group reproduces its own single run, and every other seed
-  differs from its single run in the data order only. Seed spreads measured this way leave the
+  subsampling). So the first seed of a group reproduces its own single run (to float rounding:
+  the vmapped step sums its convolutions in another order), and every other seed differs from
+  its single run in the data order only. Seed spreads measured this way leave the
   data-order part out for all but the first seed.
 
 Per seed the result is an ordinary run folder: train.jsonl with that seed's losses, and the final
