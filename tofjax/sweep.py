@@ -316,7 +316,8 @@ def _stats(values: list[float]) -> dict:
     v = np.asarray([x for x in values if x is not None and math.isfinite(x)], np.float64)
     if len(v) == 0:
         return {"mean": None, "std": None, "n": 0, "values": []}
-    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0, "n": int(len(v)),
+    # One seed has no spread: std None (shown as "(1 seed)"), not a misleading 0.
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else None, "n": int(len(v)),
             "values": [float(x) for x in v]}
 
 
@@ -420,8 +421,9 @@ def paper_checks(summary: dict, protocol: str = "tof_visual") -> list[dict]:
         for row in ("F",) if "F" in rmse else ():
             d = rmse[row]["mean"] - scores["rmse"]
             out.append({"claim": f"{row} beats {method} fill", "holds": d < 0,
-                        "exceeds_spread": bool(abs(d) > rmse[row]["std"]),
-                        "detail": f"{row} - {method} = {d * 1000:+.1f} mm (seed std {rmse[row]['std'] * 1000:.1f})"})
+                        "exceeds_spread": None if rmse[row]["std"] is None else bool(abs(d) > rmse[row]["std"]),
+                        "detail": f"{row} - {method} = {d * 1000:+.1f} mm (seed std "
+                                  f"{(rmse[row]['std'] or 0.0) * 1000:.1f})"})
     return out
 
 
@@ -471,6 +473,8 @@ def paper_tables(config) -> dict:
 def _fmt(stats: dict | None, factor: float, digits: int) -> str:
     if not stats or stats["mean"] is None:
         return "-"
+    if stats["std"] is None:
+        return f"{stats['mean'] * factor:.{digits}f} ({stats['n']} seed)"
     return f"{stats['mean'] * factor:.{digits}f} ± {stats['std'] * factor:.{digits}f}"
 
 
@@ -596,7 +600,7 @@ def bar_chart(path: str, summary: dict) -> None:
     rows = summary["rows"]
     protocols = [p for p in rows[0]["protocols"] if all(p in e["protocols"] for e in rows)]
     width = 0.8 / max(len(protocols), 1)
-    fig, ax = plt.subplots(figsize=(1.3 * len(rows) + 3, 4.2))
+    fig, ax = plt.subplots(figsize=(1.3 * len(rows) + 4.5, 4.2))
     x = np.arange(len(rows))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for j, p in enumerate(protocols):
@@ -610,7 +614,7 @@ def bar_chart(path: str, summary: dict) -> None:
     ax.set_xticks(x, [e["row"].replace("_", "\n") for e in rows])
     ax.set_ylabel("RMSE (mm)")
     ax.set_title(f"{summary['name']}: mean ± std over seeds {summary['seeds']}")
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside, never over a bar
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
