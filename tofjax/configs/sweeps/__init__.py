@@ -1,0 +1,1 @@
+"""Sweep configs for `tofjax sweep` (loaded by path, like the run configs one folder up)."""
