@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tofjax.flops import count_macs, paper_convention_counts
-from tofjax.models.layers import ChannelAttention, ConvTranspose3x3s2, DepthwiseConv3x3
+from tofjax.models.layers import ChannelAttention, ConvTranspose3x3s2, DepthwiseConv3x3, batch_norm
 from tofjax.ops.image import conv_transpose_3x3_s2
 
 
@@ -44,7 +44,7 @@ class _Layers(nn.Module):
     @nn.compact
     def __call__(self, x):
         y = nn.Conv(5, (3, 3))(x)                                   # (2, 8, 10, 5)
-        y = nn.BatchNorm(use_running_average=True)(y)
+        y = batch_norm(False, "bn")(y)                              # the model's own BatchNorm
         y = DepthwiseConv3x3()(y)
         y = ChannelAttention(ratio=5)(y) * y                        # fc: 1x1 5->1->5 on (2,1,1,5), twice
         y = ConvTranspose3x3s2(4)(y)                                # (2, 16, 20, 4)
@@ -68,3 +68,15 @@ def test_paper_convention_counts_layer_by_layer():
     assert got["norm_pool"] == bn + avg_pool
     assert got["gflops"] == 2 * (got["conv_linear"] + got["norm_pool"]) / 1e9
     assert paper_convention_counts(model.apply, variables, x) == got  # not lost to a cached trace
+
+
+def test_rows_without_the_3d_branch_match_the_paper_to_the_hundredth():
+    """The paper's table (PAPER_TABLES.md) at 640x480: A 417.73 and E 440.52 GFLOPs, BatchNorm
+    and average-pool terms included (2.14 G of them: dropping the BN rule shows here)."""
+    from tofjax.flops import model_cost
+    from tofjax.models.toformer import ABLATION_ROWS, model_config
+
+    for row, paper in (("A", 417.73), ("E", 440.52)):
+        cfg = model_config()
+        cfg.update(ABLATION_ROWS[row])
+        assert abs(model_cost(cfg, 480, 640, 2000)["gflops_paper_convention"] - paper) < 0.01, row

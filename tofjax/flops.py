@@ -77,7 +77,7 @@ def count_macs(fn: Callable, *args) -> dict[str, float]:
 
 def _layer_ops(module: nn.Module, x, y) -> tuple[float, float]:
     """(conv_linear MACs, norm_pool ops) of one layer call with input x and output y."""
-    from tofjax.models.layers import ChannelAttention, ConvTranspose3x3s2, DepthwiseConv3x3
+    from tofjax.models.layers import BatchNorm, ChannelAttention, ConvTranspose3x3s2, DepthwiseConv3x3
 
     if isinstance(module, nn.Conv):
         window = int(np.prod(module.kernel_size))
@@ -88,7 +88,7 @@ def _layer_ops(module: nn.Module, x, y) -> tuple[float, float]:
         return float(y.size) * 9, 0.0
     if isinstance(module, ConvTranspose3x3s2):
         return float(y.size) * x.shape[-1] * 9, 0.0  # per output pixel
-    if isinstance(module, nn.BatchNorm):
+    if isinstance(module, (nn.BatchNorm, BatchNorm)):  # flax's, or tofjax's torch-exact one
         return 0.0, 4.0 * x.size
     if isinstance(module, ChannelAttention):  # its global average pool; the max pool counts 0
         return 0.0, float(x.size) + x.shape[0] * x.shape[-1]
