@@ -14,8 +14,8 @@ import numpy as np
 import optax
 from flax.training import train_state
 
-from tofjax.errors import ConfigError, DataError
 from tofjax import parallel
+from tofjax.errors import ConfigError, DataError
 
 
 class TrainState(train_state.TrainState):

@@ -21,9 +21,9 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
-from tofjax.errors import ConfigError
 from tofjax import baselines, checkpointing, metrics, parallel
 from tofjax.builders import abstract_train_state, build_model, data_source_kwargs, default_loader_fn
+from tofjax.errors import ConfigError
 from tofjax.logging_utils import compiling
 
 # protocol -> (loader input_mode, visual_keep_fraction)
