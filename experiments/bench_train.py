@@ -5,8 +5,9 @@ a per-part split of forward and backward time from the XLA profiler.
         --profile --out /tmp/train_b2.json
 
 One process = one configuration (XLA_FLAGS are read at import, so flag variants need their
-own process; `--xla-flags` sets them before jax is imported). The step is `tofjax.train.
-make_train_step` exactly as training runs it (forward, multi-scale loss, backward, AdamW,
+own process; `--xla-flags` sets them before jax is imported). tofjax's XLA:CPU defaults
+(`tofjax.cpu_flags`, what the `tofjax` command runs with) are on unless `--no-tofjax-flags`.
+The step is `tofjax.train.make_train_step` exactly as training runs it (forward, multi-scale loss, backward, AdamW,
 BatchNorm statistics, finiteness check), on `example_batch` data, converted-weight-free
 (random init: timings do not depend on the weights).
 
@@ -62,6 +63,8 @@ def parse_args(argv):
     p.add_argument("--steps", type=int, default=3, help="timed steps after one warm-up")
     p.add_argument("--profile", action="store_true", help="per-part split of one extra step")
     p.add_argument("--xla-flags", default=None, help="XLA_FLAGS for this process (appended)")
+    p.add_argument("--no-tofjax-flags", action="store_true",
+                   help="without tofjax.cpu_flags' defaults (XLA's own settings)")
     p.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
                    help="override a model_config field (python literal), e.g. remat=True")
     p.add_argument("--eval", action="store_true", help="also time an eval forward (batch 1)")
@@ -181,6 +184,10 @@ def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     if args.xla_flags:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + args.xla_flags).strip()
+    if not args.no_tofjax_flags:
+        from tofjax import cpu_flags
+
+        cpu_flags.apply()
     import ast
 
     import jax

@@ -16,7 +16,10 @@ from pathlib import Path
 
 import pytest
 
+from tofjax import cpu_flags
+
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+cpu_flags.apply()  # the XLA:CPU settings the `tofjax` command runs with
 _CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                                os.path.join(tempfile.gettempdir(), "tofjax-test-xla-cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")

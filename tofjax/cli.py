@@ -44,6 +44,9 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"tofjax: error: unknown command {name!r}\n{_usage()}", file=sys.stderr)
         return 2
+    from tofjax import cpu_flags
+
+    cpu_flags.apply()  # before any command imports jax (XLA reads its flags once)
     module = importlib.import_module(COMMANDS[name][0])
     return int(module.main(rest) or 0)
 

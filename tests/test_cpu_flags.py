@@ -1,0 +1,36 @@
+"""tofjax.cpu_flags: the XLA:CPU defaults are added, never override the user, and stay off
+outside the jaxlib releases they were measured on."""
+
+from __future__ import annotations
+
+from tofjax import cpu_flags
+
+FLAG = "xla_cpu_experimental_ynn_fusion_type"
+MEASURED = cpu_flags.MEASURED_JAXLIB[0]
+
+
+def test_defaults_are_added_to_the_users_flags():
+    out = cpu_flags.with_defaults("--xla_cpu_enable_fast_math=false", MEASURED)
+    assert out.split() == ["--xla_cpu_enable_fast_math=false", f"--{FLAG}=-individual_convolution"]
+    assert cpu_flags.with_defaults("", MEASURED) == f"--{FLAG}=-individual_convolution"
+
+
+def test_a_flag_the_user_set_keeps_its_value():
+    mine = f"--{FLAG}=individual_dot"
+    assert cpu_flags.with_defaults(mine, MEASURED) == mine
+
+
+def test_other_jaxlib_releases_get_nothing():
+    assert cpu_flags.with_defaults("", cpu_flags.MEASURED_JAXLIB[1]) == ""
+    assert cpu_flags.with_defaults("", (0, 4)) == ""
+    assert cpu_flags.with_defaults("--a=1", None) == "--a=1"
+
+
+def test_apply_and_the_off_switch(monkeypatch):
+    monkeypatch.setattr(cpu_flags, "_jaxlib_version", lambda: MEASURED)
+    env = {"XLA_FLAGS": "--b=2"}
+    assert cpu_flags.apply(env) == env["XLA_FLAGS"] == f"--b=2 --{FLAG}=-individual_convolution"
+    assert cpu_flags.apply(env) == env["XLA_FLAGS"]  # idempotent
+    off = {cpu_flags.OFF_SWITCH: "0"}
+    assert cpu_flags.apply(off) == "" and "XLA_FLAGS" not in off
+

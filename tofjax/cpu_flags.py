@@ -1,0 +1,64 @@
+"""The XLA:CPU settings tofjax runs with by default, each one measured.
+
+- `xla_cpu_experimental_ynn_fusion_type=-individual_convolution`: convolutions go to XLA's own
+  (Eigen) convolution instead of YNNPACK. Their forward pass and input gradient are as fast
+  either way, but YNNPACK's kernel (weight) gradient of a 3x3 convolution is ~3.5x slower
+  (2 x 240 x 320, 64 -> 64 channels: 465-568 ms against 142-164 ms; forward 62-68 ms both).
+  Every convolution of the train step has one: the step at batch 2, 240x320 goes from 13.6 s to
+  10.1 s on these CPUs (experiments/results/train_speed.md). Inference is unchanged.
+
+XLA reads XLA_FLAGS once, when its first backend starts, so `apply()` must run before the
+first jax computation of the process. The `tofjax` command calls it first thing; the tests'
+conftest and the benchmarks do too. Library users who want the same speed call
+`tofjax.cpu_flags.apply()` at the top of their script (or set XLA_FLAGS themselves).
+
+Never overridden: a flag already named in XLA_FLAGS keeps the user's value, and
+TOFJAX_XLA_DEFAULTS=0 turns the defaults off. They are only added for jaxlib releases they were
+measured on: XLA aborts the process on a flag it does not know, and these are experimental.
+"""
+
+from __future__ import annotations
+
+import os
+from importlib import metadata
+
+DEFAULT_FLAGS = {"xla_cpu_experimental_ynn_fusion_type": "-individual_convolution"}
+# [first, last) jaxlib (major, minor) release the defaults were measured with (0.10.2).
+MEASURED_JAXLIB = ((0, 10), (0, 11))
+OFF_SWITCH = "TOFJAX_XLA_DEFAULTS"
+
+
+def _jaxlib_version() -> tuple[int, int] | None:
+    try:
+        major, minor = metadata.version("jaxlib").split(".")[:2]
+        return int(major), int(minor)
+    except (metadata.PackageNotFoundError, ValueError):
+        return None
+
+
+def with_defaults(xla_flags: str, jaxlib_version: tuple[int, int] | None) -> str:
+    """`xla_flags` (an XLA_FLAGS string) with every DEFAULT_FLAGS entry it does not name added.
+
+    Unchanged when `jaxlib_version` is outside MEASURED_JAXLIB (or unknown).
+    """
+    first, last = MEASURED_JAXLIB
+    if jaxlib_version is None or not first <= jaxlib_version < last:
+        return xla_flags
+    named = {item.lstrip("-").split("=", 1)[0] for item in xla_flags.split()}
+    added = [f"--{name}={value}" for name, value in DEFAULT_FLAGS.items() if name not in named]
+    return " ".join([xla_flags.strip()] + added).strip() if added else xla_flags
+
+
+def apply(environ=None) -> str:
+    """Add the defaults to `environ["XLA_FLAGS"]` (os.environ by default); returns its value.
+
+    Call before the first jax computation; later calls change nothing XLA sees.
+    """
+    environ = os.environ if environ is None else environ
+    current = environ.get("XLA_FLAGS", "")
+    if environ.get(OFF_SWITCH, "1") == "0":
+        return current
+    updated = with_defaults(current, _jaxlib_version())
+    if updated != current:
+        environ["XLA_FLAGS"] = updated
+    return updated
