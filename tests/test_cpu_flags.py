@@ -11,13 +11,15 @@ MEASURED = cpu_flags.MEASURED_JAXLIB[0]
 
 def test_defaults_are_added_to_the_users_flags():
     out = cpu_flags.with_defaults("--xla_cpu_enable_fast_math=false", MEASURED)
-    assert out.split() == ["--xla_cpu_enable_fast_math=false", f"--{FLAG}=-individual_convolution"]
-    assert cpu_flags.with_defaults("", MEASURED) == f"--{FLAG}=-individual_convolution"
+    defaults = [f"--{name}={value}" for name, value in cpu_flags.DEFAULT_FLAGS.items()]
+    assert out.split() == ["--xla_cpu_enable_fast_math=false"] + defaults
+    assert cpu_flags.with_defaults("", MEASURED).split() == defaults
 
 
 def test_a_flag_the_user_set_keeps_its_value():
     mine = f"--{FLAG}=individual_dot"
-    assert cpu_flags.with_defaults(mine, MEASURED) == mine
+    out = cpu_flags.with_defaults(mine, MEASURED).split()
+    assert out[0] == mine and not any(item.startswith(f"--{FLAG}=") for item in out[1:])
 
 
 def test_other_jaxlib_releases_get_nothing():
@@ -29,7 +31,8 @@ def test_other_jaxlib_releases_get_nothing():
 def test_apply_and_the_off_switch(monkeypatch):
     monkeypatch.setattr(cpu_flags, "_jaxlib_version", lambda: MEASURED)
     env = {"XLA_FLAGS": "--b=2"}
-    assert cpu_flags.apply(env) == env["XLA_FLAGS"] == f"--b=2 --{FLAG}=-individual_convolution"
+    assert cpu_flags.apply(env) == env["XLA_FLAGS"]
+    assert env["XLA_FLAGS"].startswith("--b=2 ") and f"--{FLAG}=-individual_convolution" in env["XLA_FLAGS"]
     assert cpu_flags.apply(env) == env["XLA_FLAGS"]  # idempotent
     off = {cpu_flags.OFF_SWITCH: "0"}
     assert cpu_flags.apply(off) == "" and "XLA_FLAGS" not in off

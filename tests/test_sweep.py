@@ -76,8 +76,28 @@ def test_sweep_config_errors_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "unknown row 'Q'" in err
     assert sweep_cmd.main(["--config", SWEEP_CONFIG, "--workdir", str(tmp_path),
-                           f"--config.train.data.root={tmp_path / 'none'}"]) == 2
+                           f"--config.train.data.root={tmp_path / 'none'}", "--config.make_data="]) == 2
     assert "no such folder" in capsys.readouterr().err
+    assert sweep_cmd.main(["--config", SWEEP_CONFIG, "--workdir", str(tmp_path),
+                           f"--config.train.data.root={tmp_path / 'none'}",
+                           "--config.make_data=--frames 2 --out elsewhere"]) == 2
+    assert "drop --out" in capsys.readouterr().err and not (tmp_path / "none").exists()
+
+
+def test_a_missing_dataset_is_written_from_the_sweep_config(tmp_path):
+    """One command from scratch: the sweep writes its data with make-data, then uses it as is."""
+    from tofjax.commands import sweep as sweep_cmd
+
+    cfg = load_config("sweeps/ablation")
+    cfg.train.data.root = str(tmp_path / "data")
+    cfg.make_data = "--sequences 2 --frames 2 --height 32 --width 32 --slam_variants no_ba"
+    sweep_cmd.make_missing_data(cfg)
+    split = json.loads((tmp_path / "data" / "split.json").read_text())
+    assert len(split["train"]) == 2 and len(split["test"]) == 2
+    assert (tmp_path / "data" / split["test"][0]["rgb_name"].split("/")[0] / "sparse_visual_no_ba").is_dir()
+    stamp = (tmp_path / "data" / "split.json").stat().st_mtime_ns
+    sweep_cmd.make_missing_data(cfg)  # there now: left alone
+    assert (tmp_path / "data" / "split.json").stat().st_mtime_ns == stamp
 
 
 def test_paper_numbers_are_read_from_the_tables(shared_dir):

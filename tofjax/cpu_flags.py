@@ -6,6 +6,10 @@
   (2 x 240 x 320, 64 -> 64 channels: 465-568 ms against 142-164 ms; forward 62-68 ms both).
   Every convolution of the train step has one: the step at batch 2, 240x320 goes from 13.6 s to
   10.1 s on these CPUs (experiments/results/train_speed.md). Inference is unchanged.
+- `xla_cpu_enable_concurrency_optimized_scheduler=false`: XLA:CPU's default schedule orders
+  the program for two threads running independent thunks, and keeps far more activations
+  alive for it: the train step's temporaries go from 6.85 GB to 5.09 GB (peak resident set
+  10.2 -> 8.3 GB), and it is faster, not slower (11.2 -> 10.1 s; compile 52 -> 43 s).
 
 XLA reads XLA_FLAGS once, when its first backend starts, so `apply()` must run before the
 first jax computation of the process. The `tofjax` command calls it first thing; the tests'
@@ -22,7 +26,8 @@ from __future__ import annotations
 import os
 from importlib import metadata
 
-DEFAULT_FLAGS = {"xla_cpu_experimental_ynn_fusion_type": "-individual_convolution"}
+DEFAULT_FLAGS = {"xla_cpu_experimental_ynn_fusion_type": "-individual_convolution",
+                 "xla_cpu_enable_concurrency_optimized_scheduler": "false"}
 # [first, last) jaxlib (major, minor) release the defaults were measured with (0.10.2).
 MEASURED_JAXLIB = ((0, 10), (0, 11))
 OFF_SWITCH = "TOFJAX_XLA_DEFAULTS"

@@ -43,6 +43,9 @@ def _define(fv):
                         "check one training step against this reference fixture (.npz; its _fp64 "
                         "twin beside it is read when present) instead of the forward pass",
                         flag_values=fv)
+    flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
+                      "forward pass: the model's compute_dtype (bfloat16: mixed precision; pass "
+                      "tolerances that fit it, e.g. --atol 0.05 --pred_atol 0.1)", flag_values=fv)
     flags.DEFINE_bool("all_tensors", False,
                       "--train_step: print every tensor's verdict, not only the failures", flag_values=fv)
 
@@ -52,6 +55,8 @@ def main(argv: list[str]) -> int:
     args = parse("tofjax parity", argv, _define, doc=__doc__)
     require(args, "state_dict", "io")
     if args.train_step is not None:
+        if args.compute_dtype != "float32":
+            raise UsageError("--compute_dtype: the training-step check is float32 only")
         from tofjax.interop import train_parity
 
         if not train_parity.run(args.state_dict, args.io, args.train_step, verbose=args.all_tensors):
@@ -64,6 +69,7 @@ def main(argv: list[str]) -> int:
     batch = io_to_batch(io)
     check_input_size(*batch["rgb"].shape[1:3])
     cfg = model_config()
+    cfg.compute_dtype = args.compute_dtype
     if "knn_idx_1" in io:  # a reference run with another k: match it
         cfg.knn_k = int(io["knn_idx_1"].shape[-1])
     variables = load_reference_variables(args.state_dict, cfg)
@@ -96,7 +102,8 @@ def main(argv: list[str]) -> int:
         rows.append((name, f"{max_abs:.3e}", f"{max_rel:.3e}", status))
 
     mode = "reference kNN fed" if args.reference_knn else "own kNN"
-    print(f"parity ({mode}): {args.state_dict} on {args.io}")
+    precision = "" if args.compute_dtype == "float32" else f", compute_dtype {args.compute_dtype}"
+    print(f"parity ({mode}{precision}): {args.state_dict} on {args.io}")
     print(f"{'tensor':<10} {'max abs diff':>18} {'max rel diff':>20}  result")
     for name, a, r, s in rows:
         print(f"{name:<10} {a:>18} {r:>20}  {s}")

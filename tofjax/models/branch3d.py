@@ -15,12 +15,14 @@ the sparse grid; projecting per point does it with N instead of H/2 x W/2 positi
 
 from __future__ import annotations
 
+from typing import Any
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from tofjax.errors import ConfigError
-from tofjax.models.layers import CoordAtt, batch_norm, conv
+from tofjax.models.layers import CoordAtt, batch_norm, conv, rematted
 from tofjax.ops import graph, knn as knn_ops, sampling, scatter
 from tofjax.ops.reduce import max_reduce
 
@@ -48,11 +50,12 @@ class EdgeConv(nn.Module):
     Batch statistics (training) are taken over real points only, so padding changes nothing.
     """
     features: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, f, idx, mask, train: bool = False):
         edges = graph.edge_features(f, idx)                       # (B, N, k, 2C)
-        y = conv(self.features, 1, "0", use_bias=False)(edges)
+        y = conv(self.features, 1, "0", use_bias=False, dtype=self.dtype)(edges)
         y = batch_norm(train, "1")(y, mask=mask[:, :, None, None])
         return max_reduce(nn.leaky_relu(y, 0.2), 2)               # (B, N, C_out)
 
@@ -76,16 +79,18 @@ class DCNv4(nn.Module):
     """
     groups: int = DCN_GROUPS
     modulation_init: float = 0.0
+    dtype: Any = jnp.float32  # value and output projections; offsets and modulation: float32
 
     @nn.compact
     def __call__(self, x):
         c = x.shape[-1]
         n_om = -(-self.groups * 27 // 8) * 8
-        value = nn.Dense(c, name="value_proj")(x)
+        value = nn.Dense(c, dtype=self.dtype, name="value_proj")(x).astype(jnp.float32)
         om = nn.Dense(n_om, kernel_init=nn.initializers.zeros,
                       bias_init=_offset_mask_bias_init(self.groups, self.modulation_init),
                       name="offset_mask")(x)
-        return nn.Dense(c, name="output_proj")(sampling.dcnv4_sample(value, om, self.groups))
+        return nn.Dense(c, dtype=self.dtype, name="output_proj")(
+            sampling.dcnv4_sample(value, om, self.groups))
 
 
 class Branch3D(nn.Module):
@@ -104,7 +109,8 @@ class Branch3D(nn.Module):
         cfg = self.cfg
         b, h, w, _ = enc_0.shape
         mask = jnp.ones(points.shape[:2], bool) if point_mask is None else point_mask.astype(bool)
-        f2d = conv(24, 3, "preConv.0")(enc_0)
+        dtype = jnp.dtype(cfg.get("compute_dtype", "float32"))
+        f2d = conv(24, 3, "preConv.0", dtype=dtype)(enc_0)
         f2d = CoordAtt(name="preConv.1")(f2d, train)
         pixels = scatter.point_pixels(points)
         # Named scopes label the kernels' ops in profiles (experiments/bench_train.py).
@@ -123,16 +129,21 @@ class Branch3D(nn.Module):
                     idx = knn_ops.knn(f, cfg.knn_k, mask)
             extras[f"knn_idx_{i + 1}"] = idx
             extras[f"knn_features_{i + 1}"] = f
-            f = EdgeConv(width, name=f"conv{i + 1}")(f, idx, mask, train)
+            # The first EdgeConv reads raw pixel offsets and metres: float32 always.
+            f = EdgeConv(width, jnp.float32 if i == 0 else dtype, name=f"conv{i + 1}")(
+                f, idx, mask, train)
             layer_outputs.append(f)
 
-        desc = nn.Dense(256, use_bias=False, name="linear4.0")(jnp.concatenate(layer_outputs, -1))
-        desc = nn.Dense(64, use_bias=False, name="linear4.1")(desc)               # (B, N, 64)
-        project = [conv(64, 1, "conv7.0", use_bias=False), conv(32, 1, "conv7.1", use_bias=False)]
+        desc = nn.Dense(256, use_bias=False, dtype=dtype, name="linear4.0")(
+            jnp.concatenate(layer_outputs, -1))
+        desc = nn.Dense(64, use_bias=False, dtype=dtype, name="linear4.1")(desc)  # (B, N, 64)
+        desc = desc.astype(jnp.float32)  # scatter-sums and the channel softmax in float32
+        project = [conv(64, 1, "conv7.0", use_bias=False, dtype=dtype),
+                   conv(32, 1, "conv7.1", use_bias=False, dtype=dtype)]
         cells = (h // 2, w // 2)
         if cfg.branch3d_interaction == "sparse_to_dense":
             # (B, N, 1, C) "images" of points: the same conv7 parameters as in "jpp".
-            per_point = project[1](project[0](desc[:, :, None, :]))[:, :, 0]       # (B, N, 32)
+            per_point = project[1](project[0](desc[:, :, None, :]))[:, :, 0].astype(jnp.float32)
             return scatter.jpp_pool(per_point, pixels, mask, cells), extras
         if cfg.branch3d_interaction != "jpp":
             raise ConfigError(f"model.branch3d_interaction={cfg.branch3d_interaction!r}: "
@@ -140,6 +151,7 @@ class Branch3D(nn.Module):
         with jax.named_scope("jpp"):
             grid = jax.nn.softmax(scatter.jpp_pool(desc, pixels, mask, cells), axis=-1)  # (B, H/2, W/2, 64)
         for name in ("dcn5", "dcn6"):
-            grid = DCNv4(modulation_init=cfg.dcn_modulation_init, name=f"{name}.0")(grid)
+            grid = rematted(DCNv4, cfg.get("remat", "none"), ())(
+                modulation_init=cfg.dcn_modulation_init, dtype=dtype, name=f"{name}.0")(grid)
             grid = nn.leaky_relu(batch_norm(train, f"{name}.1")(grid), 0.2)
-        return project[1](project[0](grid)), extras
+        return project[1](project[0](grid)).astype(jnp.float32), extras

@@ -5,11 +5,14 @@ auxiliary depths of the multi-scale loss.
 
 from __future__ import annotations
 
+from typing import Any
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from tofjax.models.layers import BasicBlock, Conv3x3Head, ConvBNReLU, ConvTransposeBNReLU, conv
+from tofjax.models.layers import (BasicBlock, Conv3x3Head, ConvBNReLU, ConvTransposeBNReLU, conv,
+                                  rematted)
 from tofjax.ops.image import resize_bilinear_align_corners
 
 # (name, ConvTranspose output channels, BasicBlock CBAM ratio, encoder skip it joins)
@@ -21,11 +24,14 @@ class UpBlock(nn.Module):
     """ConvTranspose(k3, s2) BN ReLU ("0") then a BasicBlock ("1")."""
     features: int
     ratio: int
+    remat: str = "none"
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, train: bool = False):
-        x = ConvTransposeBNReLU(self.features, name="0")(x, train)
-        return BasicBlock(self.features, ratio=self.ratio, name="1")(x, train)
+        x = rematted(ConvTransposeBNReLU, self.remat)(self.features, self.dtype, name="0")(x, train)
+        return rematted(BasicBlock, self.remat)(self.features, ratio=self.ratio, dtype=self.dtype,
+                                                name="1")(x, train)
 
 
 class Decoder(nn.Module):
@@ -33,25 +39,30 @@ class Decoder(nn.Module):
     pred_2 (B,H/2,W/2,1), pred_4 (B,H/4,W/4,1). Depths in metres.
 
     The guidance and confidence heads are built in every ablation row, with or without DySPN:
-    the paper's GFLOPs for its rows without SPN count them.
+    the paper's GFLOPs for its rows without SPN count them. `remat`: layers.REMAT_MODES.
+    `dtype`: of the up-sampling blocks and the heads' hidden convolutions; the last conv of
+    every head (depth, guidance, confidence) is float32.
     """
+    remat: str = "none"
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, enc, train: bool = False):
         x = enc["enc_4"]
         ups = {}
         for name, features, ratio, skip in UP_BLOCKS:
-            x = UpBlock(features, ratio, name=name)(x, train)
+            x = UpBlock(features, ratio, self.remat, self.dtype, name=name)(x, train)
             ups[name] = x
             target = enc[skip]
             # Identity when H, W are divisible by 16; align-corners bilinear otherwise.
             x = jnp.concatenate([resize_bilinear_align_corners(x, target.shape[1:3]), target], -1)
         u = x                                                              # (B, H, W, 112)
-        pred_init = nn.relu(conv(1, 3, "dep_dec0.0")(ConvBNReLU(64, name="dep_dec1")(u, train)))
+        head = rematted(ConvBNReLU, self.remat)
+        pred_init = nn.relu(conv(1, 3, "dep_dec0.0")(head(64, dtype=self.dtype, name="dep_dec1")(u, train)))
         out = {"pred_init": pred_init,
                "pred_2": Conv3x3Head(name="conv_disp1")(ups["dec4"]),
                "pred_4": Conv3x3Head(name="conv_disp2")(ups["dec5"]),
-               "guide": conv(27, 3, "gd_dec0.0")(ConvBNReLU(64, name="gd_dec1")(u, train)),
+               "guide": conv(27, 3, "gd_dec0.0")(head(64, dtype=self.dtype, name="gd_dec1")(u, train)),
                "conf": jax.nn.sigmoid(
-                   conv(1, 3, "cf_dec0.0")(ConvBNReLU(32, name="cf_dec1")(u, train)))}
+                   conv(1, 3, "cf_dec0.0")(head(32, dtype=self.dtype, name="cf_dec1")(u, train)))}
         return out

@@ -10,7 +10,7 @@ enc_3 (128, 1/8), enc_4 (160, 1/16).
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from tofjax.models.branch3d import Branch3D
 from tofjax.models.layers import (LN_EPS, BasicBlock, ConvBNReLU, DepthwiseConv3x3, batch_norm,
-                                  conv, gelu)
+                                  conv, gelu, rematted)
 from tofjax.ops import image as image_ops
 from tofjax.ops import xca as xca_ops
 
@@ -44,14 +44,15 @@ class DilatedConv(nn.Module):
     """
     dilation: int
     drop_path_rate: float = 0.0
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         c = x.shape[-1]
         y = DepthwiseConv3x3(self.dilation, name="ddwconv.conv")(x)
         y = batch_norm(train, "bn1")(y)
-        y = nn.Dense(6 * c, name="pwconv1")(y)
-        y = nn.Dense(c, name="pwconv2")(gelu(y))
+        y = nn.Dense(6 * c, dtype=self.dtype, name="pwconv1")(y)
+        y = nn.Dense(c, dtype=self.dtype, name="pwconv2")(gelu(y))
         gamma = self.param("gamma", nn.initializers.constant(1e-6), (c,))
         return x + drop_path(self, gamma * y, self.drop_path_rate, train)
 
@@ -59,14 +60,17 @@ class DilatedConv(nn.Module):
 class XCA(nn.Module):
     """Cross-covariance attention on tokens (B, N, C) with a fused qkv projection (bias)."""
     num_heads: int = NUM_HEADS
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, tokens):
         c = tokens.shape[-1]
         temperature = self.param("temperature", nn.initializers.ones, (self.num_heads, 1, 1))
-        q, k, v = xca_ops.split_heads(nn.Dense(3 * c, name="qkv")(tokens), self.num_heads)
+        qkv = nn.Dense(3 * c, dtype=self.dtype, name="qkv")(tokens).astype(jnp.float32)
+        q, k, v = xca_ops.split_heads(qkv, self.num_heads)
+        # The (C/h x C/h) attention itself stays float32: L2 norms and a softmax over tokens.
         out = xca_ops.cross_covariance_attention(q, k, v, temperature)
-        return nn.Dense(c, name="proj")(xca_ops.merge_heads(out))
+        return nn.Dense(c, dtype=self.dtype, name="proj")(xca_ops.merge_heads(out))
 
 
 class PositionalEncodingFourier(nn.Module):
@@ -89,6 +93,7 @@ class LGFI(nn.Module):
     num_heads: int = NUM_HEADS
     use_pos_emb: bool = False
     drop_path_rate: float = 0.0
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, train: bool = False):
@@ -98,11 +103,12 @@ class LGFI(nn.Module):
             tokens = tokens + PositionalEncodingFourier(c, name="pos_embd")(h, w)
         tokens = tokens.reshape(b, h * w, c)
         normed = nn.LayerNorm(epsilon=LN_EPS, name="norm_xca")(tokens)
-        attended = XCA(self.num_heads, name="xca")(normed)
+        attended = XCA(self.num_heads, self.dtype, name="xca")(normed)
         gamma_xca = self.param("gamma_xca", nn.initializers.ones, (c,))
         tokens = tokens + gamma_xca * attended
         y = nn.LayerNorm(epsilon=LN_EPS, name="norm")(tokens)
-        y = nn.Dense(c, name="pwconv2")(gelu(nn.Dense(6 * c, name="pwconv1")(y)))
+        y = nn.Dense(c, dtype=self.dtype, name="pwconv2")(
+            gelu(nn.Dense(6 * c, dtype=self.dtype, name="pwconv1")(y)))
         gamma = self.param("gamma", nn.initializers.constant(1e-6), (c,))
         return x + drop_path(self, (gamma * y).reshape(b, h, w, c), self.drop_path_rate, train)
 
@@ -117,16 +123,19 @@ class Stage(nn.Module):
     use_pos_emb: bool = False
     use_lgfi: bool = True
     drop_path_rates: Sequence[float] | None = None
+    remat: str = "none"
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         n = len(self.dilations)
         rates = self.drop_path_rates or (0.0,) * (n + 1)
         for i, d in enumerate(self.dilations):
-            x = DilatedConv(d, rates[i], name=str(i))(x, train)
+            x = rematted(DilatedConv, self.remat)(d, rates[i], self.dtype, name=str(i))(x, train)
         if not self.use_lgfi:
             return x
-        return LGFI(NUM_HEADS, self.use_pos_emb, rates[n], name=str(n))(x, train)
+        return rematted(LGFI, self.remat)(NUM_HEADS, self.use_pos_emb, rates[n], self.dtype,
+                                          name=str(n))(x, train)
 
 
 def stage_drop_path_rates(rate: float) -> list[tuple[float, ...]]:
@@ -158,15 +167,19 @@ class Encoder(nn.Module):
             rgbd = image_ops.max_pool2x2(rgbd)
             x_down.append(rgbd)
 
-        f_rgb = ConvBNReLU(48, 3, bn=False, name="rgb_init")(rgb)
+        dtype = jnp.dtype(cfg.get("compute_dtype", "float32"))
+        # The depth input conv stays float32: bfloat16 would round metres to 3 digits.
+        f_rgb = ConvBNReLU(48, 3, bn=False, dtype=dtype, name="rgb_init")(rgb)
         f_dep = ConvBNReLU(16, 3, bn=False, name="dep_init")(sparse_depth)
-        x = ConvBNReLU(64, 3, bn=False, name="rgbd_fusion1")(jnp.concatenate([f_rgb, f_dep], -1))
-        x = BasicBlock(64, ratio=16, name="rgbd_fusion2.0")(x, train)
-        enc_0 = BasicBlock(64, ratio=16, name="rgbd_fusion2.1")(x, train)
+        x = ConvBNReLU(64, 3, bn=False, dtype=dtype, name="rgbd_fusion1")(
+            jnp.concatenate([f_rgb, f_dep], -1))
+        block = rematted(BasicBlock, cfg.get("remat", "none"))
+        x = block(64, ratio=16, dtype=dtype, name="rgbd_fusion2.0")(x, train)
+        enc_0 = block(64, ratio=16, dtype=dtype, name="rgbd_fusion2.1")(x, train)
         out = {"enc_0": enc_0}
 
-        s = BasicBlock(64, stride=2, ratio=16, name="downsample_layer0.0")(enc_0, train)
-        s = BasicBlock(64, ratio=16, name="downsample_layer0.1")(s, train)
+        s = block(64, stride=2, ratio=16, dtype=dtype, name="downsample_layer0.0")(enc_0, train)
+        s = block(64, ratio=16, dtype=dtype, name="downsample_layer0.1")(s, train)
         if cfg.use_branch3d:
             branch = Branch3D(cfg, name="branch3d_stage0")
             x3d, extras = branch(enc_0, points, point_mask, train, knn_override)
@@ -176,11 +189,13 @@ class Encoder(nn.Module):
             x = s                                                  # X_2d, 64
         rates = stage_drop_path_rates(cfg.drop_path_rate)
         feat = Stage(STAGE_DILATIONS[0], use_pos_emb=True, use_lgfi=cfg.use_stage0_lgfi,
-                     drop_path_rates=rates[0], name="stages.0")(x, train)
+                     drop_path_rates=rates[0], remat=cfg.get("remat", "none"), dtype=dtype,
+                     name="stages.0")(x, train)
         out["enc_1"] = feat
         for i in range(1, 4):
-            s = BasicBlock(STAGE_DIMS[i], stride=2, ratio=16, name=f"downsample_layer{i}.0")(
+            s = block(STAGE_DIMS[i], stride=2, ratio=16, dtype=dtype, name=f"downsample_layer{i}.0")(
                 jnp.concatenate([s, feat, x_down[i - 1]], axis=-1), train)
-            feat = Stage(STAGE_DILATIONS[i], drop_path_rates=rates[i], name=f"stages.{i}")(s, train)
+            feat = Stage(STAGE_DILATIONS[i], drop_path_rates=rates[i], remat=cfg.get("remat", "none"),
+                         dtype=dtype, name=f"stages.{i}")(s, train)
             out[f"enc_{i + 1}"] = feat
         return out

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -11,6 +13,28 @@ from tofjax.ops import norm as norm_ops
 
 BN_EPS = 1e-5
 LN_EPS = 1e-6
+
+# What the backward pass keeps (model_config().remat): "none" keeps every activation XLA wants;
+# "blocks" keeps only the input of each residual block (CBAM BasicBlock, SDC, LGFI, decoder
+# ConvBNReLU head, DCNv4, DySPN iteration) and recomputes the block's inside in the backward
+# pass: about one more forward pass of compute for a fraction of the memory.
+REMAT_MODES = ("none", "blocks")
+
+# Mixed precision (model_config().compute_dtype): the `dtype` of a module is the dtype its
+# convolutions and dense layers compute in; parameters, BatchNorm, LayerNorm, softmaxes, the
+# loss and the optimiser stay float32. Layers whose outputs are geometry (depth heads, sampling
+# offsets, modulation, confidence) and the kNN distances are float32 whatever the setting.
+COMPUTE_DTYPES = ("float32", "bfloat16")
+
+
+def rematted(module_cls, remat: str, static_argnums: tuple[int, ...] = (2,)):
+    """`module_cls`, or `nn.remat` of it when remat == "blocks" (same variables and names).
+
+    static_argnums count `self` as 0: (2,) marks `__call__(self, x, train)`'s `train` static.
+    """
+    if remat not in REMAT_MODES:
+        raise ValueError(f"remat={remat!r}: use one of {', '.join(map(repr, REMAT_MODES))}")
+    return nn.remat(module_cls, static_argnums=static_argnums) if remat == "blocks" else module_cls
 
 
 class BatchNorm(nn.Module):
@@ -30,6 +54,7 @@ class BatchNorm(nn.Module):
     @nn.compact
     def __call__(self, x, mask=None):
         """x (..., C); mask bool broadcastable to x.shape[:-1] + (1,) (training statistics only)."""
+        x = x.astype(jnp.float32)  # statistics in float32 under mixed precision too
         c = x.shape[-1]
         ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
         ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
@@ -53,12 +78,12 @@ def batch_norm(train: bool, name: str) -> BatchNorm:
 
 
 def conv(features: int, kernel: int, name: str, stride: int = 1, padding: int | None = None,
-         dilation: int = 1, use_bias: bool = True) -> nn.Conv:
-    """torch Conv2d(k, stride, padding=k//2 by default) in NHWC."""
+         dilation: int = 1, use_bias: bool = True, dtype: Any = jnp.float32) -> nn.Conv:
+    """torch Conv2d(k, stride, padding=k//2 by default) in NHWC, computing in `dtype`."""
     pad = kernel // 2 * dilation if padding is None else padding
     return nn.Conv(features, (kernel, kernel), strides=(stride, stride),
                    padding=((pad, pad), (pad, pad)), kernel_dilation=(dilation, dilation),
-                   use_bias=use_bias, name=name)
+                   use_bias=use_bias, dtype=dtype, name=name)
 
 
 def gelu(x: jax.Array) -> jax.Array:
@@ -75,10 +100,11 @@ class ConvBNReLU(nn.Module):
     features: int
     kernel: int = 3
     bn: bool = True
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, train: bool = False):
-        x = conv(self.features, self.kernel, "0", use_bias=not self.bn)(x)
+        x = conv(self.features, self.kernel, "0", use_bias=not self.bn, dtype=self.dtype)(x)
         if self.bn:
             x = batch_norm(train, "1")(x)
         return nn.relu(x)
@@ -87,21 +113,23 @@ class ConvBNReLU(nn.Module):
 class _SharedMLP(nn.Module):
     """1x1 conv (C -> C/ratio), ReLU, 1x1 conv back; keys "0" and "2" as in torch's Sequential."""
     ratio: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
         c = x.shape[-1]
-        x = nn.relu(conv(c // self.ratio, 1, "0", use_bias=False)(x))
-        return conv(c, 1, "2", use_bias=False)(x)
+        x = nn.relu(conv(c // self.ratio, 1, "0", use_bias=False, dtype=self.dtype)(x))
+        return conv(c, 1, "2", use_bias=False, dtype=self.dtype)(x)
 
 
 class ChannelAttention(nn.Module):
     """CBAM channel attention: sigmoid(fc(avg) + fc(max)) with one shared `fc`."""
     ratio: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
-        fc = _SharedMLP(self.ratio, name="fc")
+        fc = _SharedMLP(self.ratio, self.dtype, name="fc")
         avg, mx = image_ops.channel_pools(x)
         return jax.nn.sigmoid(fc(avg) + fc(mx))
 
@@ -122,21 +150,23 @@ class BasicBlock(nn.Module):
     features: int
     stride: int = 1
     ratio: int = 16
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         if self.stride == 2:
             out = Conv3x3Stride2(self.features, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)),
-                                 use_bias=False, name="conv1")(x)
+                                 use_bias=False, dtype=self.dtype, name="conv1")(x)
         else:
-            out = conv(self.features, 3, "conv1", stride=self.stride, use_bias=False)(x)
+            out = conv(self.features, 3, "conv1", stride=self.stride, use_bias=False,
+                       dtype=self.dtype)(x)
         out = nn.relu(batch_norm(train, "bn1")(out))
-        out = conv(self.features, 3, "conv2", use_bias=False)(out)
+        out = conv(self.features, 3, "conv2", use_bias=False, dtype=self.dtype)(out)
         out = batch_norm(train, "bn2")(out)
-        out = ChannelAttention(self.ratio, name="ca")(out) * out
+        out = ChannelAttention(self.ratio, self.dtype, name="ca")(out) * out
         out = SpatialAttention(name="sa")(out) * out
         if self.stride != 1 or x.shape[-1] != self.features:
-            x = Downsample(self.features, self.stride, name="downsample")(x, train)
+            x = Downsample(self.features, self.stride, self.dtype, name="downsample")(x, train)
         return nn.relu(out + x)
 
 
@@ -144,12 +174,14 @@ class Downsample(nn.Module):
     """Residual projection of BasicBlock: 1x1 conv (stride) + BN. Keys "0", "1"."""
     features: int
     stride: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         # A 1x1 conv with stride s reads every s-th pixel: subsample first, then a stride-1
         # conv, whose gradients stay on XLA:CPU's fast path (the strided form's do not).
-        x = conv(self.features, 1, "0", use_bias=False)(x[:, ::self.stride, ::self.stride])
+        x = conv(self.features, 1, "0", use_bias=False, dtype=self.dtype)(
+            x[:, ::self.stride, ::self.stride])
         return batch_norm(train, "1")(x)
 
 
@@ -167,7 +199,8 @@ class Conv3x3Stride2(nn.Conv):
             raise ValueError("Conv3x3Stride2: a 3x3 kernel without bias only")
         kernel = self.param("kernel", self.kernel_init, (3, 3, x.shape[-1], self.features),
                             self.param_dtype)
-        return image_ops.conv3x3_stride2(x, kernel)
+        dtype = self.dtype or jnp.float32
+        return image_ops.conv3x3_stride2(x.astype(dtype), kernel.astype(dtype))
 
 
 class CoordAtt(nn.Module):
@@ -203,22 +236,24 @@ class ConvTransposeBNReLU(nn.Module):
     Keys "0" (param `transposed_kernel` (3, 3, Cin, Cout)) and "1" (BN).
     """
     features: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, train: bool = False):
-        up = ConvTranspose3x3s2(self.features, name="0")(x)
+        up = ConvTranspose3x3s2(self.features, self.dtype, name="0")(x)
         return nn.relu(batch_norm(train, "1")(up))
 
 
 class ConvTranspose3x3s2(nn.Module):
     """Holds the (3, 3, Cin, Cout) kernel of `ops.image.conv_transpose_3x3_s2` (no bias)."""
     features: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
         kernel = self.param("transposed_kernel", nn.initializers.lecun_normal(),
                             (3, 3, x.shape[-1], self.features))
-        return image_ops.conv_transpose_3x3_s2(x, kernel)
+        return image_ops.conv_transpose_3x3_s2(x.astype(self.dtype), kernel.astype(self.dtype))
 
 
 class Conv3x3Head(nn.Module):

@@ -32,6 +32,7 @@ class DySPN(nn.Module):
     finally pred = max(h, 0). Depths in metres.
     """
     iterations: int = 3
+    remat: str = "none"  # "blocks": each iteration's sampling is recomputed in the backward pass
 
     @nn.compact
     def __call__(self, pred_init, guide, conf, sparse_depth):
@@ -41,9 +42,10 @@ class DySPN(nn.Module):
                      kernel_init=nn.initializers.zeros, name="conv_offset_aff")(guide)
         oa = oa.reshape(b, h, w, self.iterations, CHANNELS_PER_ITERATION)
         c = propagation_confidence(sparse_depth, conf)
+        propagate = jax.checkpoint(deformable_propagation) if self.remat == "blocks" else deformable_propagation
         depth = pred_init
         for t in range(self.iterations):
             offsets = round_to_float16(oa[..., t, :18])
             affinity = round_to_float16(jax.nn.softmax(oa[..., t, 18:], axis=-1))
-            depth = (1.0 - c) * deformable_propagation(depth, offsets, affinity) + c * sparse_depth
+            depth = (1.0 - c) * propagate(depth, offsets, affinity) + c * sparse_depth
         return jnp.maximum(depth, 0.0)

@@ -16,6 +16,7 @@ import numpy as np
 from tofjax.errors import ConfigError
 from tofjax.models.decoder import Decoder
 from tofjax.models.encoder import Encoder
+from tofjax.models.layers import COMPUTE_DTYPES, REMAT_MODES
 from tofjax.models.spn import DySPN
 
 
@@ -47,6 +48,13 @@ def model_config() -> ml_collections.ConfigDict:
     # Stochastic depth over the encoder's SDC/LGFI blocks (linear 0 -> rate), training only;
     # > 0 needs a "dropout" rng in apply(). 0 = off.
     cfg.drop_path_rate = 0.0
+    # Activation memory of training (layers.REMAT_MODES): "none" keeps what XLA wants for the
+    # backward pass; "blocks" keeps each residual block's input only and recomputes the rest.
+    # Same numbers either way; a trade of step time for memory (experiments/results/train_speed.md).
+    cfg.remat = "none"
+    # Mixed precision (layers.COMPUTE_DTYPES): "bfloat16" runs the convolutions and dense layers
+    # of features in bfloat16 with float32 parameters, statistics, heads, loss and optimiser.
+    cfg.compute_dtype = "float32"
     return cfg
 
 
@@ -94,6 +102,11 @@ def check_switches(cfg) -> None:
     for name in ("use_branch3d", "use_stage0_lgfi", "use_dyspn"):
         if not isinstance(cfg[name], bool):
             raise ConfigError(f"model.{name}={cfg[name]!r}: must be True or False")
+    if cfg.get("remat", "none") not in REMAT_MODES:
+        raise ConfigError(f"model.remat={cfg.remat!r}: use one of {', '.join(map(repr, REMAT_MODES))}")
+    if cfg.get("compute_dtype", "float32") not in COMPUTE_DTYPES:
+        raise ConfigError(f"model.compute_dtype={cfg.compute_dtype!r}: use one of "
+                          f"{', '.join(map(repr, COMPUTE_DTYPES))}")
     if cfg.branch3d_interaction not in BRANCH3D_INTERACTIONS:
         raise ConfigError(f"model.branch3d_interaction={cfg.branch3d_interaction!r}: use one of "
                          f"{', '.join(map(repr, BRANCH3D_INTERACTIONS))}")
@@ -156,9 +169,10 @@ class ToFormer(nn.Module):
         sparse = jnp.clip(batch["sparse_depth"], 0.0, cfg.max_depth)
         enc = Encoder(cfg, name="encoder")(rgb, sparse, batch.get("points"),
                                            batch.get("point_mask"), train, knn_override)
-        dec = Decoder(name="decoder")(enc, train)
+        dec = Decoder(cfg.get("remat", "none"), jnp.dtype(cfg.get("compute_dtype", "float32")),
+                      name="decoder")(enc, train)
         if cfg.use_dyspn:
-            pred = DySPN(cfg.spn_iterations, name="dyspn")(
+            pred = DySPN(cfg.spn_iterations, cfg.get("remat", "none"), name="dyspn")(
                 dec["pred_init"], dec["guide"], dec["conf"], sparse)
         else:
             pred = dec["pred_init"]  # already >= 0 (ReLU head)

@@ -120,10 +120,15 @@ def dcnv4_sample(value: jax.Array, offset_mask: jax.Array, groups: int) -> jax.A
     base_c = base_c.reshape(h, w, 3, 3).transpose(0, 1, 3, 2).reshape(h, w, 9)
     rows = base_r[None, :, :, None, :] + dy                      # (B, H, W, G, 9)
     cols = base_c[None, :, :, None, :] + dx
-    corners, weights = gather_corners(value.reshape(b, h, w, groups, cg), rows, cols)
-    # One weighted sum over the 9 kernel points x 4 corners, in the output's own layout.
-    out = weighted_sum(modulation[..., None] * weights, corners, 2)   # (B, H, W, G, Cg)
-    return out.reshape(b, h, w, c)
+    # The gathered corners (B, H, W, G, 36, Cg) are 36x the value map (675 MB for the two layers
+    # at batch 2, 240x320): recomputed in the backward pass (one more gather) instead of kept.
+    @jax.checkpoint
+    def sample(value, rows, cols, modulation):
+        corners, weights = gather_corners(value.reshape(b, h, w, groups, cg), rows, cols)
+        # One weighted sum over the 9 kernel points x 4 corners, in the output's own layout.
+        return weighted_sum(modulation[..., None] * weights, corners, 2)   # (B, H, W, G, Cg)
+
+    return sample(value, rows, cols, modulation).reshape(b, h, w, c)
 
 
 def deformable_propagation(depth: jax.Array, offsets: jax.Array, affinity: jax.Array) -> jax.Array:

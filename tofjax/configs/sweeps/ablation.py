@@ -1,9 +1,10 @@
 """The paper's ablation as one sweep: rows A-F and F_sparse_to_dense x seeds, trained on
 synthetic data at a CPU size, scored on ToF&Visual and ToF-only, and row F on the SLAM table.
 
-    tofjax make-data --out data/synth_ablation --sequences 8 --frames 24 --height 48 --width 64 \\
-        --slam_variants shi_tomasi,no_ba
     tofjax sweep --config experiments/configs/sweeps/ablation.py --workdir runs/ablation
+
+writes the dataset first when config.train.data.root is missing (`tofjax make-data` with
+config.make_data's arguments), then trains and scores every cell.
 
 `--config.train.FIELD=VALUE` changes the training config every cell shares (any field of
 laser_tof.py); `--config.rows=A,F --config.seeds=0,1` a subset. Row switches come from
@@ -37,6 +38,10 @@ def get_config():
     c.eval_split = "test"
     c.eval_max_batches = -1  # -1: the whole split
     c.paper_tables = ""  # "": ../shared/reference/PAPER_TABLES.md beside the repository
+    # `tofjax make-data` arguments (without --out) that write train.data.root when it is missing;
+    # "": never write data (a missing root is then an error).
+    c.make_data = ("--sequences 8 --frames 24 --height 48 --width 64 --seed 0 "
+                   "--slam_variants shi_tomasi,no_ba")
 
     # The training config of every cell (laser_tof.py, scaled to a CPU): the paper trains the
     # ablation on ToF&Visual input, so do the cells; loss and optimiser are the paper's.
