@@ -72,9 +72,11 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
 def test_sweep_config_errors_are_one_line(tmp_path, capsys):
     from tofjax.commands import sweep as sweep_cmd
 
-    assert sweep_cmd.main(["--config", SWEEP_CONFIG, "--workdir", str(tmp_path), "--config.rows=A,Q"]) == 2
+    assert sweep_cmd.main(["--config", SWEEP_CONFIG, "--workdir", str(tmp_path), "--config.rows=A,Q",
+                           f"--config.train.data.root={tmp_path / 'data'}"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "unknown row 'Q'" in err
+    assert not (tmp_path / "data").exists()  # a bad sweep config writes no dataset
     assert sweep_cmd.main(["--config", SWEEP_CONFIG, "--workdir", str(tmp_path),
                            f"--config.train.data.root={tmp_path / 'none'}", "--config.make_data="]) == 2
     assert "no such folder" in capsys.readouterr().err

@@ -214,14 +214,21 @@ def check_inputs(config, rows) -> None:
 
 
 def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[[str], None] | None = None,
-              progress: bool = False, command: str = "") -> dict:
+              progress: bool = False, command: str = "",
+              prepare_data: Callable[[ml_collections.ConfigDict], None] | None = None) -> dict:
     """Run every cell not finished yet (module doc) and write the results. Returns results.json's
-    content. say: where the progress lines go (default: stdout); command: recorded in the results."""
+    content. say: where the progress lines go (default: stdout); command: recorded in the results;
+    prepare_data(config): called once the sweep config is known to be valid, before its inputs
+    are checked (the CLI writes a missing dataset there)."""
     say = say or (lambda line: print(line, flush=True))
     rows, seeds = row_names(config), seed_list(config)
     k = int(config.seeds_in_parallel)
     if k < 1:
         raise ConfigError(f"config.seeds_in_parallel={k}: must be >= 1")
+    for r in rows:
+        protocols_of(config, r)  # unknown protocols: an error before anything is written
+    if prepare_data is not None:
+        prepare_data(config)
     check_inputs(config, rows)
     os.makedirs(workdir, exist_ok=True)
     cells = [(r, s) for r in rows for s in seeds]

@@ -36,8 +36,8 @@ def main(argv: list[str]) -> int:
     from tofjax import sweep
 
     command = shlex.join(["tofjax", "sweep", *argv])
-    make_missing_data(fv.config)
-    sweep.run_sweep(fv.config, fv.workdir, progress=fv.progress, command=command)
+    sweep.run_sweep(fv.config, fv.workdir, progress=fv.progress, command=command,
+                    prepare_data=make_missing_data)
     return 0
 
 
