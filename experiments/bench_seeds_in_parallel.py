@@ -54,6 +54,9 @@ def run(out: str, k: int, args, extra: list[str]) -> dict:
 def step_times(args, repeats: int = 5) -> dict:
     import importlib.util
 
+    from tofjax import cpu_flags
+
+    cpu_flags.apply()  # what `tofjax sweep` runs with (the other mode runs the command itself)
     import jax
     import jax.numpy as jnp
 
