@@ -17,7 +17,8 @@ LN_EPS = 1e-6
 # What the backward pass keeps (model_config().remat): "none" keeps every activation XLA wants;
 # "blocks" keeps only the input of each residual block (CBAM BasicBlock, SDC, LGFI, decoder
 # ConvBNReLU head, DCNv4, DySPN iteration) and recomputes the block's inside in the backward
-# pass: about one more forward pass of compute for a fraction of the memory.
+# pass, one more forward pass of compute meant to buy memory. On XLA:CPU it buys none (slower
+# and larger: experiments/results/train_speed.md); it is there for accelerators.
 REMAT_MODES = ("none", "blocks")
 
 # Mixed precision (model_config().compute_dtype): the `dtype` of a module is the dtype its

@@ -50,7 +50,8 @@ def model_config() -> ml_collections.ConfigDict:
     cfg.drop_path_rate = 0.0
     # Activation memory of training (layers.REMAT_MODES): "none" keeps what XLA wants for the
     # backward pass; "blocks" keeps each residual block's input only and recomputes the rest.
-    # Same numbers either way; a trade of step time for memory (experiments/results/train_speed.md).
+    # Same numbers either way; meant to trade step time for memory on accelerators (on XLA:CPU
+    # it costs both: experiments/results/train_speed.md).
     cfg.remat = "none"
     # Mixed precision (layers.COMPUTE_DTYPES): "bfloat16" runs the convolutions and dense layers
     # of features in bfloat16 with float32 parameters, statistics, heads, loss and optimiser.
