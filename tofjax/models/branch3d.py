@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from tofjax.errors import ConfigError
-from tofjax.models.layers import CoordAtt, batch_norm, conv, rematted
+from tofjax.models.layers import CoordAtt, batch_norm, compute_dtype, conv, remat_mode, rematted
 from tofjax.ops import graph, knn as knn_ops, sampling, scatter
 from tofjax.ops.reduce import max_reduce
 
@@ -109,7 +109,7 @@ class Branch3D(nn.Module):
         cfg = self.cfg
         b, h, w, _ = enc_0.shape
         mask = jnp.ones(points.shape[:2], bool) if point_mask is None else point_mask.astype(bool)
-        dtype = jnp.dtype(cfg.get("compute_dtype", "float32"))
+        dtype = compute_dtype(cfg)
         f2d = conv(24, 3, "preConv.0", dtype=dtype)(enc_0)
         f2d = CoordAtt(name="preConv.1")(f2d, train)
         pixels = scatter.point_pixels(points)
@@ -151,7 +151,7 @@ class Branch3D(nn.Module):
         with jax.named_scope("jpp"):
             grid = jax.nn.softmax(scatter.jpp_pool(desc, pixels, mask, cells), axis=-1)  # (B, H/2, W/2, 64)
         for name in ("dcn5", "dcn6"):
-            grid = rematted(DCNv4, cfg.get("remat", "none"), ())(
+            grid = rematted(DCNv4, remat_mode(cfg), ())(
                 modulation_init=cfg.dcn_modulation_init, dtype=dtype, name=f"{name}.0")(grid)
             grid = nn.leaky_relu(batch_norm(train, f"{name}.1")(grid), 0.2)
         return project[1](project[0](grid)).astype(jnp.float32), extras

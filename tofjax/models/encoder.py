@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from tofjax.models.branch3d import Branch3D
 from tofjax.models.layers import (LN_EPS, BasicBlock, ConvBNReLU, DepthwiseConv3x3, batch_norm,
-                                  conv, gelu, rematted)
+                                  compute_dtype, conv, gelu, remat_mode, rematted)
 from tofjax.ops import image as image_ops
 from tofjax.ops import xca as xca_ops
 
@@ -167,13 +167,13 @@ class Encoder(nn.Module):
             rgbd = image_ops.max_pool2x2(rgbd)
             x_down.append(rgbd)
 
-        dtype = jnp.dtype(cfg.get("compute_dtype", "float32"))
+        dtype = compute_dtype(cfg)
         # The depth input conv stays float32: bfloat16 would round metres to 3 digits.
         f_rgb = ConvBNReLU(48, 3, bn=False, dtype=dtype, name="rgb_init")(rgb)
         f_dep = ConvBNReLU(16, 3, bn=False, name="dep_init")(sparse_depth)
         x = ConvBNReLU(64, 3, bn=False, dtype=dtype, name="rgbd_fusion1")(
             jnp.concatenate([f_rgb, f_dep], -1))
-        block = rematted(BasicBlock, cfg.get("remat", "none"))
+        block = rematted(BasicBlock, remat_mode(cfg))
         x = block(64, ratio=16, dtype=dtype, name="rgbd_fusion2.0")(x, train)
         enc_0 = block(64, ratio=16, dtype=dtype, name="rgbd_fusion2.1")(x, train)
         out = {"enc_0": enc_0}
@@ -189,13 +189,13 @@ class Encoder(nn.Module):
             x = s                                                  # X_2d, 64
         rates = stage_drop_path_rates(cfg.drop_path_rate)
         feat = Stage(STAGE_DILATIONS[0], use_pos_emb=True, use_lgfi=cfg.use_stage0_lgfi,
-                     drop_path_rates=rates[0], remat=cfg.get("remat", "none"), dtype=dtype,
+                     drop_path_rates=rates[0], remat=remat_mode(cfg), dtype=dtype,
                      name="stages.0")(x, train)
         out["enc_1"] = feat
         for i in range(1, 4):
             s = block(STAGE_DIMS[i], stride=2, ratio=16, dtype=dtype, name=f"downsample_layer{i}.0")(
                 jnp.concatenate([s, feat, x_down[i - 1]], axis=-1), train)
-            feat = Stage(STAGE_DILATIONS[i], drop_path_rates=rates[i], remat=cfg.get("remat", "none"),
+            feat = Stage(STAGE_DILATIONS[i], drop_path_rates=rates[i], remat=remat_mode(cfg),
                          dtype=dtype, name=f"stages.{i}")(s, train)
             out[f"enc_{i + 1}"] = feat
         return out

@@ -28,6 +28,16 @@ REMAT_MODES = ("none", "blocks")
 COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
+def remat_mode(cfg) -> str:
+    """model.remat of a model config ("none" for configs written before the field existed)."""
+    return cfg.get("remat", "none")
+
+
+def compute_dtype(cfg) -> jnp.dtype:
+    """model.compute_dtype of a model config as a dtype (float32 for configs that predate it)."""
+    return jnp.dtype(cfg.get("compute_dtype", "float32"))
+
+
 def rematted(module_cls, remat: str, static_argnums: tuple[int, ...] = (2,)):
     """`module_cls`, or `nn.remat` of it when remat == "blocks" (same variables and names).
 

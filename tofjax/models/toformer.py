@@ -16,7 +16,7 @@ import numpy as np
 from tofjax.errors import ConfigError
 from tofjax.models.decoder import Decoder
 from tofjax.models.encoder import Encoder
-from tofjax.models.layers import COMPUTE_DTYPES, REMAT_MODES
+from tofjax.models.layers import COMPUTE_DTYPES, REMAT_MODES, compute_dtype, remat_mode
 from tofjax.models.spn import DySPN
 
 
@@ -103,7 +103,7 @@ def check_switches(cfg) -> None:
     for name in ("use_branch3d", "use_stage0_lgfi", "use_dyspn"):
         if not isinstance(cfg[name], bool):
             raise ConfigError(f"model.{name}={cfg[name]!r}: must be True or False")
-    if cfg.get("remat", "none") not in REMAT_MODES:
+    if remat_mode(cfg) not in REMAT_MODES:
         raise ConfigError(f"model.remat={cfg.remat!r}: use one of {', '.join(map(repr, REMAT_MODES))}")
     if cfg.get("compute_dtype", "float32") not in COMPUTE_DTYPES:
         raise ConfigError(f"model.compute_dtype={cfg.compute_dtype!r}: use one of "
@@ -170,10 +170,10 @@ class ToFormer(nn.Module):
         sparse = jnp.clip(batch["sparse_depth"], 0.0, cfg.max_depth)
         enc = Encoder(cfg, name="encoder")(rgb, sparse, batch.get("points"),
                                            batch.get("point_mask"), train, knn_override)
-        dec = Decoder(cfg.get("remat", "none"), jnp.dtype(cfg.get("compute_dtype", "float32")),
+        dec = Decoder(remat_mode(cfg), compute_dtype(cfg),
                       name="decoder")(enc, train)
         if cfg.use_dyspn:
-            pred = DySPN(cfg.spn_iterations, cfg.get("remat", "none"), name="dyspn")(
+            pred = DySPN(cfg.spn_iterations, remat_mode(cfg), name="dyspn")(
                 dec["pred_init"], dec["guide"], dec["conf"], sparse)
         else:
             pred = dec["pred_init"]  # already >= 0 (ReLU head)
