@@ -52,8 +52,10 @@ def get_config():
     t.data.input_mode = "tof_visual"
     t.batch_size = 4
     t.eval_batch_size = 4
-    t.steps_per_epoch = 25  # fixed, so that the schedule does not depend on the dataset's size
-    t.num_epochs = 8  # 200 steps
+    # Fixed, so that the schedule does not depend on the dataset's size. 400 steps: at 200
+    # (25 an epoch) one seed of row F still lost to IDW fill (experiments/results/ablation_synthetic_cpu.md).
+    t.steps_per_epoch = 50
+    t.num_epochs = 8  # 400 steps
     t.optim.learning_rate = 5e-4
     t.optim.warmup_epochs = 0.5
     t.optim.decay_epochs = (5, 7)  # the paper's boundaries scaled from 80 to 8 epochs
