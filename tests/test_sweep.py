@@ -133,3 +133,26 @@ def test_a_cell_counts_as_finished_only_under_the_same_config_and_protocols(tmp_
     assert sweep.finished_cell(str(tmp_path), other, ["tof_visual"]) is None  # another config
     assert sweep.protocols_of(cfg, "F")[:2] == ["tof_visual", "tof"] and "no_ba" in sweep.protocols_of(cfg, "F")
     assert "no_ba" not in sweep.protocols_of(cfg, "A")
+
+
+def test_slam_protocols_are_compared_seed_by_seed_on_the_same_checkpoints():
+    from tofjax import sweep
+
+    def stats(values):
+        return {m: sweep._stats(values) for m in ("rmse", "mae", "rel")}
+
+    slam = {"tof_visual": stats([2.0, 3.0, 2.5]), "no_ba": stats([2.2, 3.1, 2.45]),
+            "slam0": stats([2.1, float("nan"), 2.6])}  # a non-finite score: no pairs, not shifted ones
+    paired = sweep.paired_differences(slam, "tof_visual")
+    assert list(paired) == ["no_ba"] and paired["no_ba"] == pytest.approx([0.2, 0.1, -0.05])
+    assert sweep.paired_differences({"no_ba": slam["no_ba"]}, "tof_visual") == {}
+
+    summary = {"name": "s", "reference_row": "F", "rows": [], "baselines": {}, "seeds": [0, 1, 2],
+               "slam": {"F": slam}, "slam_paired": {"F": paired},
+               "paper_slam": {"ORB-SLAM3": {"protocol": "tof_visual", "rmse_mm": 924.07, "mae_mm": 379.06},
+                              "no backend optimisation": {"protocol": "no_ba", "rmse_mm": 1068.61,
+                                                          "mae_mm": 540.42}}}
+    md = sweep.markdown(summary)
+    assert "| no backend optimisation | no_ba | 2583.3 ± 464.6 | +200.0, +100.0, -50.0 |" in md
+    assert "| ORB-SLAM3 | tof_visual | 2500.0 ± 500.0 | - |" in md
+    assert "| - | slam0 | 2350.0 ± 353.6 | ? |" in md

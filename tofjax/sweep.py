@@ -376,10 +376,31 @@ def summarize(config, workdir: str, rows: list[str], seeds: list[int], results: 
             e.setdefault("diff_to_reference", {})[p] = {m: _difference(stats[m], base[m]) if base else None
                                                         for m, _, _ in TABLE_METRICS}
     slam = {row: by_row[row]["protocols"] for row in parse_list(config.slam_rows, "slam_rows") if row in by_row}
+    slam_paired = {row: paired_differences(stats, SLAM_REFERENCE) for row, stats in slam.items()}
     return {"name": config.name, "reference_row": ref, "rows": out_rows, "baselines": baselines,
-            "slam": slam, "paper_slam": paper.get("slam", {}), "seeds": seeds,
+            "slam": slam, "slam_paired": slam_paired, "paper_slam": paper.get("slam", {}), "seeds": seeds,
             "sweep_config": json.loads(config.to_json_best_effort()),
             "cells": [results[(r, s)] for r in sorted(rows, key=order.index) for s in seeds]}
+
+
+# The SLAM table's protocols are scored on the same checkpoints as this one (the paper's ORB-SLAM3).
+SLAM_REFERENCE = "tof_visual"
+
+
+def paired_differences(protocols: dict, reference: str, metric: str = "rmse") -> dict:
+    """{protocol: [per-seed metric minus the reference protocol's]} for a row's protocols scored
+    on the same checkpoints (one per seed), so each difference is paired: a sign shared by every
+    seed is an effect of the inputs even where the seed spread of the metric itself is larger.
+    Empty where the reference is missing or a seed's score is not finite (the pairs would shift)."""
+    ref = protocols.get(reference)
+    if ref is None:
+        return {}
+    out = {}
+    for p, stats in protocols.items():
+        a, b = stats[metric]["values"], ref[metric]["values"]
+        if p != reference and len(a) == len(b) == stats[metric]["n"] == ref[metric]["n"] and a:
+            out[p] = [x - y for x, y in zip(a, b)]
+    return out
 
 
 def _difference(a: dict, b: dict) -> dict | None:
@@ -493,6 +514,13 @@ def _fmt_diff(diff: dict | None, factor: float, digits: int) -> str:
     return f"{diff['mean'] * factor:+.{digits}f}{' *' if diff['exceeds_spread'] else ''}"
 
 
+def _fmt_per_seed(paired: dict, protocol: str) -> str:
+    """A protocol's paired RMSE differences to SLAM_REFERENCE in mm, e.g. "+126.0, +105.2, +128.4"."""
+    if protocol == SLAM_REFERENCE:
+        return "-"
+    return ", ".join(f"{d * 1000:+.1f}" for d in paired[protocol]) if protocol in paired else "?"
+
+
 def _switches(sw: dict) -> tuple[str, str, str]:
     yes = lambda flag: "yes" if flag else "-"  # noqa: E731
     three_d = yes(sw["use_branch3d"])
@@ -548,25 +576,32 @@ def markdown(summary: dict) -> str:
             lines.append(f"| {c['claim']} | {'yes' if c['holds'] else 'no'} | {spread} | {c['detail']} |")
         lines.append("")
     for row, stats in summary["slam"].items():
+        paired = summary.get("slam_paired", {}).get(row, {})
+        per_seed = lambda p: _fmt_per_seed(paired, p)  # noqa: E731
         lines += [f"## SLAM table, row {row} (zero-shot, one checkpoint per seed)", "",
-                  "| paper's SLAM / behaviour | protocol | RMSE (mm) | MAE (mm) | REL | paper RMSE | paper MAE |",
-                  "|---|---|---:|---:|---:|---:|---:|"]
+                  f"| paper's SLAM / behaviour | protocol | RMSE (mm) | Δ RMSE vs {SLAM_REFERENCE}, each seed "
+                  "| MAE (mm) | REL | paper RMSE | paper MAE |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|"]
         shown = set()
         for label, pap in summary["paper_slam"].items():
             p = pap["protocol"]
             if p is None:
                 lines.append(f"| {label} | (none: SuperPoint needs learned weights, not available offline) "
-                             f"| - | - | - | {pap['rmse_mm']} | {pap['mae_mm']} |")
+                             f"| - | - | - | - | {pap['rmse_mm']} | {pap['mae_mm']} |")
                 continue
             if p in stats:
                 shown.add(p)
-                lines.append(f"| {label} | {p} | {_fmt(stats[p]['rmse'], 1000, 1)} | {_fmt(stats[p]['mae'], 1000, 1)} "
-                             f"| {_fmt(stats[p]['rel'], 1, 4)} | {pap['rmse_mm']} | {pap['mae_mm']} |")
+                lines.append(f"| {label} | {p} | {_fmt(stats[p]['rmse'], 1000, 1)} | {per_seed(p)} | "
+                             f"{_fmt(stats[p]['mae'], 1000, 1)} | {_fmt(stats[p]['rel'], 1, 4)} | "
+                             f"{pap['rmse_mm']} | {pap['mae_mm']} |")
         for p, st in stats.items():
             if p not in shown:
-                lines.append(f"| - | {p} | {_fmt(st['rmse'], 1000, 1)} | {_fmt(st['mae'], 1000, 1)} | "
+                lines.append(f"| - | {p} | {_fmt(st['rmse'], 1000, 1)} | {per_seed(p)} | {_fmt(st['mae'], 1000, 1)} | "
                              f"{_fmt(st['rel'], 1, 4)} | - | - |")
-        lines.append("")
+        lines += ["", f"Δ each seed: that seed's checkpoint under the protocol minus the same checkpoint "
+                  f"under `{SLAM_REFERENCE}` (seeds {summary['seeds']} in order), a paired difference: a "
+                  "sign shared by every seed is an effect of the input points, even where the seed "
+                  "spread of the RMSE is larger.", ""]
     return "\n".join(lines)
 
 
