@@ -44,6 +44,12 @@ def _define(fv):
     flags.DEFINE_integer("frames", 20, "frames per sequence", flag_values=fv)
     flags.DEFINE_integer("height", 480, "image height, pixels", flag_values=fv)
     flags.DEFINE_integer("width", 640, "image width, pixels", flag_values=fv)
+    flags.DEFINE_integer("test_sequences", 1, "whole sequences held out for test (never seen in train)",
+                         flag_values=fv)
+    flags.DEFINE_integer("val_sequences", 1, "whole sequences held out for validation (none when "
+                         "--sequences is 2)", flag_values=fv)
+    flags.DEFINE_bool("balance_kinds", False, "hold out test and val sequences kind by kind, so that they "
+                      "cover the scene kinds evenly (default: a seeded draw over all sequences)", flag_values=fv)
     flags.DEFINE_string("kinds", ",".join(SCENE_KINDS), "scene kinds to cycle through", flag_values=fv)
     flags.DEFINE_enum("gt_source", "render", ("render", "reconstruction"),
                       "render: exact ray-cast depth; reconstruction: simulated LiDAR map (tofjax.groundtruth)",
@@ -134,6 +140,12 @@ def main(argv: list[str]) -> int:
         raise UsageError(f"--slam_variants: unknown {unknown[0]!r}; choose from {', '.join(SLAM_VARIANTS)}")
     if args.sequences < 1 or args.frames < 1 or args.height < 8 or args.width < 8:
         raise UsageError("need --sequences >= 1, --frames >= 1 and an image of at least 8x8")
+    if args.test_sequences < 1 or args.val_sequences < 0:
+        raise UsageError("need --test_sequences >= 1 and --val_sequences >= 0")
+    n_test, n_val = held_out(args)
+    if args.sequences > 1 and n_test + n_val >= args.sequences:
+        raise UsageError(f"--test_sequences {n_test} and --val_sequences {n_val} leave no training "
+                         f"sequence of --sequences {args.sequences}")
     out = os.path.abspath(args.out)
     replace = check_out(out, args.overwrite)
     # Everything is written into a hidden sibling folder and renamed into place at the end, so
@@ -162,6 +174,13 @@ def main(argv: list[str]) -> int:
     return 0
 
 
+def held_out(args) -> tuple[int, int]:
+    """(test, val) sequences to hold out: none of either for a single sequence, no val for two."""
+    if args.sequences < 2:
+        return 0, 0
+    return args.test_sequences, args.val_sequences if args.sequences >= 3 else 0
+
+
 def _write_dataset(out: str, kinds: list[str], args) -> dict:
     """Every sequence, split.json and intrinsics.json into `out`; returns the split."""
     from tqdm import tqdm
@@ -169,9 +188,9 @@ def _write_dataset(out: str, kinds: list[str], args) -> dict:
     for i in range(args.sequences):
         write_sequence(out, i, kinds[i % len(kinds)], args, bar)
     bar.close()
-    n_test = 1 if args.sequences >= 2 else 0
-    n_val = 1 if args.sequences >= 3 else 0
-    split = make_split(out, args.seed, val_sequences=n_val, test_sequences=n_test) if n_test else \
+    n_test, n_val = held_out(args)
+    split = make_split(out, args.seed, val_sequences=n_val, test_sequences=n_test,
+                       balance_kinds=args.balance_kinds) if n_test else \
         {"train": [], "val": [], "test": []}
     if not n_test:   # one sequence: nothing can stay unseen; use it for everything, and say so
         from tofjax.data.laser_tof import list_sequence

@@ -132,13 +132,27 @@ def list_sequence(root: str, sequence: str) -> list[dict]:
              "guide_name": f"{sequence}/sparse/{n}"} for n in names]
 
 
-def make_split(root: str, seed: int, val_sequences: int = 1, test_sequences: int = 1) -> dict:
-    """Split whole sequences: val and test sequences are never seen in train (seeded shuffle)."""
+def make_split(root: str, seed: int, val_sequences: int = 1, test_sequences: int = 1,
+               balance_kinds: bool = False) -> dict:
+    """Split whole sequences: val and test sequences are never seen in train (seeded shuffle).
+
+    balance_kinds: sequences named `<id>_<kind>` (make-data's) are dealt kind by kind, so that
+    the held-out sequences cover the scene kinds evenly instead of by chance.
+    """
     seqs = sorted(d for d in os.listdir(root) if os.path.isdir(os.path.join(root, d, "color")))
     if len(seqs) < val_sequences + test_sequences + 1:
         raise DataError(f"{root}: {len(seqs)} sequences, need at least "
                         f"{val_sequences + test_sequences + 1} for train/val/test")
-    order = [seqs[i] for i in np.random.default_rng([int(seed), 5]).permutation(len(seqs))]
+    rng = np.random.default_rng([int(seed), 5])
+    if balance_kinds:
+        by_kind: dict[str, list[str]] = {}
+        for name in seqs:
+            by_kind.setdefault(name.split("_", 1)[-1], []).append(name)
+        piles = [[group[i] for i in rng.permutation(len(group))] for _, group in sorted(by_kind.items())]
+        piles = [piles[i] for i in rng.permutation(len(piles))]
+        order = [pile[j] for j in range(max(map(len, piles))) for pile in piles if j < len(pile)]
+    else:
+        order = [seqs[i] for i in rng.permutation(len(seqs))]
     parts = {"test": order[:test_sequences], "val": order[test_sequences:test_sequences + val_sequences],
              "train": sorted(order[test_sequences + val_sequences:])}
     return {k: [e for s in sorted(v) for e in list_sequence(root, s)] for k, v in parts.items()}

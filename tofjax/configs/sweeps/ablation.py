@@ -40,8 +40,12 @@ def get_config():
     c.paper_tables = ""  # "": ../shared/reference/PAPER_TABLES.md beside the repository
     # `tofjax make-data` arguments (without --out) that write train.data.root when it is missing;
     # "": never write data (a missing root is then an error).
-    c.make_data = ("--sequences 8 --frames 24 --height 48 --width 64 --seed 0 "
-                   "--slam_variants shi_tomasi,no_ba")
+    # 32 short sequences rather than 8 long ones: at the same step budget the networks see 26
+    # training scenes instead of 6 (consecutive frames of a sequence are near-duplicates), and
+    # the test set is 4 unseen scenes, one of each kind, instead of one
+    # (experiments/results/ablation_synthetic_cpu.md: on 8 sequences 400 steps did worse than 200).
+    c.make_data = ("--sequences 32 --frames 12 --height 48 --width 64 --seed 0 "
+                   "--test_sequences 4 --val_sequences 2 --balance_kinds --slam_variants shi_tomasi,no_ba")
 
     # The training config of every cell (laser_tof.py, scaled to a CPU): the paper trains the
     # ablation on ToF&Visual input, so do the cells; loss and optimiser are the paper's.
@@ -52,10 +56,10 @@ def get_config():
     t.data.input_mode = "tof_visual"
     t.batch_size = 4
     t.eval_batch_size = 4
-    # Fixed, so that the schedule does not depend on the dataset's size. 400 steps: at 200
-    # (25 an epoch) one seed of row F still lost to IDW fill (experiments/results/ablation_synthetic_cpu.md).
-    t.steps_per_epoch = 50
-    t.num_epochs = 8  # 400 steps
+    # Fixed, so that the schedule does not depend on the dataset's size; 320 steps keep the
+    # whole sweep (21 cells) within about two hours on 2 CPU cores.
+    t.steps_per_epoch = 40
+    t.num_epochs = 8  # 320 steps
     t.optim.learning_rate = 5e-4
     t.optim.warmup_epochs = 0.5
     t.optim.decay_epochs = (5, 7)  # the paper's boundaries scaled from 80 to 8 epochs
