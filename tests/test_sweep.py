@@ -143,9 +143,10 @@ def test_slam_protocols_are_compared_seed_by_seed_on_the_same_checkpoints():
 
     slam = {"tof_visual": stats([2.0, 3.0, 2.5]), "no_ba": stats([2.2, 3.1, 2.45]),
             "slam0": stats([2.1, float("nan"), 2.6])}  # a non-finite score: no pairs, not shifted ones
-    paired = sweep.paired_differences(slam, "tof_visual")
+    paired = sweep.paired_differences(slam, "tof_visual", 3)
     assert list(paired) == ["no_ba"] and paired["no_ba"] == pytest.approx([0.2, 0.1, -0.05])
-    assert sweep.paired_differences({"no_ba": slam["no_ba"]}, "tof_visual") == {}
+    assert sweep.paired_differences({"no_ba": slam["no_ba"]}, "tof_visual", 3) == {}
+    assert sweep.paired_differences(slam, "tof_visual", 4) == {}  # a seed's reference score is missing
 
     summary = {"name": "s", "reference_row": "F", "rows": [], "baselines": {}, "seeds": [0, 1, 2],
                "slam": {"F": slam}, "slam_paired": {"F": paired},

@@ -376,7 +376,7 @@ def summarize(config, workdir: str, rows: list[str], seeds: list[int], results: 
             e.setdefault("diff_to_reference", {})[p] = {m: _difference(stats[m], base[m]) if base else None
                                                         for m, _, _ in TABLE_METRICS}
     slam = {row: by_row[row]["protocols"] for row in parse_list(config.slam_rows, "slam_rows") if row in by_row}
-    slam_paired = {row: paired_differences(stats, SLAM_REFERENCE) for row, stats in slam.items()}
+    slam_paired = {row: paired_differences(stats, SLAM_REFERENCE, len(seeds)) for row, stats in slam.items()}
     return {"name": config.name, "reference_row": ref, "rows": out_rows, "baselines": baselines,
             "slam": slam, "slam_paired": slam_paired, "paper_slam": paper.get("slam", {}), "seeds": seeds,
             "sweep_config": json.loads(config.to_json_best_effort()),
@@ -387,20 +387,18 @@ def summarize(config, workdir: str, rows: list[str], seeds: list[int], results: 
 SLAM_REFERENCE = "tof_visual"
 
 
-def paired_differences(protocols: dict, reference: str, metric: str = "rmse") -> dict:
+def paired_differences(protocols: dict, reference: str, num_seeds: int, metric: str = "rmse") -> dict:
     """{protocol: [per-seed metric minus the reference protocol's]} for a row's protocols scored
     on the same checkpoints (one per seed), so each difference is paired: a sign shared by every
     seed is an effect of the inputs even where the seed spread of the metric itself is larger.
-    Empty where the reference is missing or a seed's score is not finite (the pairs would shift)."""
+    A protocol is left out where it or the reference lacks a finite score for any of the
+    `num_seeds` seeds (_stats drops those, so the pairs would shift)."""
     ref = protocols.get(reference)
-    if ref is None:
+    if ref is None or len(ref[metric]["values"]) != num_seeds:
         return {}
-    out = {}
-    for p, stats in protocols.items():
-        a, b = stats[metric]["values"], ref[metric]["values"]
-        if p != reference and len(a) == len(b) == stats[metric]["n"] == ref[metric]["n"] and a:
-            out[p] = [x - y for x, y in zip(a, b)]
-    return out
+    return {p: [x - y for x, y in zip(stats[metric]["values"], ref[metric]["values"])]
+            for p, stats in protocols.items()
+            if p != reference and len(stats[metric]["values"]) == num_seeds}
 
 
 def _difference(a: dict, b: dict) -> dict | None:
@@ -577,7 +575,6 @@ def markdown(summary: dict) -> str:
         lines.append("")
     for row, stats in summary["slam"].items():
         paired = summary.get("slam_paired", {}).get(row, {})
-        per_seed = lambda p: _fmt_per_seed(paired, p)  # noqa: E731
         lines += [f"## SLAM table, row {row} (zero-shot, one checkpoint per seed)", "",
                   f"| paper's SLAM / behaviour | protocol | RMSE (mm) | Δ RMSE vs {SLAM_REFERENCE}, each seed "
                   "| MAE (mm) | REL | paper RMSE | paper MAE |",
@@ -591,12 +588,13 @@ def markdown(summary: dict) -> str:
                 continue
             if p in stats:
                 shown.add(p)
-                lines.append(f"| {label} | {p} | {_fmt(stats[p]['rmse'], 1000, 1)} | {per_seed(p)} | "
+                lines.append(f"| {label} | {p} | {_fmt(stats[p]['rmse'], 1000, 1)} | {_fmt_per_seed(paired, p)} | "
                              f"{_fmt(stats[p]['mae'], 1000, 1)} | {_fmt(stats[p]['rel'], 1, 4)} | "
                              f"{pap['rmse_mm']} | {pap['mae_mm']} |")
         for p, st in stats.items():
             if p not in shown:
-                lines.append(f"| - | {p} | {_fmt(st['rmse'], 1000, 1)} | {per_seed(p)} | {_fmt(st['mae'], 1000, 1)} | "
+                lines.append(f"| - | {p} | {_fmt(st['rmse'], 1000, 1)} | {_fmt_per_seed(paired, p)} | "
+                             f"{_fmt(st['mae'], 1000, 1)} | "
                              f"{_fmt(st['rel'], 1, 4)} | - | - |")
         lines += ["", f"Δ each seed: that seed's checkpoint under the protocol minus the same checkpoint "
                   f"under `{SLAM_REFERENCE}` (seeds {summary['seeds']} in order), a paired difference: a "
