@@ -57,8 +57,6 @@ def test_bad_arguments(tmp_path):
 
 
 def test_held_out_sequence_counts(tmp_path):
-    import json
-
     out = tmp_path / "d"
     assert cli(["make-data", "--out", str(out), "--sequences", "7", "--frames", "2", "--height", "16",
                 "--width", "16", "--test_sequences", "3", "--val_sequences", "2", "--quiet"]) == 0
@@ -174,17 +172,12 @@ def test_slam_variants_for_the_slam_table(tiny_dataset, tmp_path):
     assert cli(["make-data", "--out", str(tmp_path / "bad"), "--slam_variants", "superpoint"]) == 2
 
 
-def test_balance_kinds_holds_out_every_scene_kind():
-    import json
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as tmp:
-        out = os.path.join(tmp, "d")
-        assert cli(["make-data", "--out", out, "--sequences", "8", "--frames", "1", "--height", "16",
-                    "--width", "16", "--test_sequences", "4", "--val_sequences", "2", "--balance_kinds",
-                    "--quiet"]) == 0
-        with open(os.path.join(out, "split.json")) as f:
-            split = json.load(f)
+def test_balance_kinds_holds_out_every_scene_kind(tmp_path):
+    out = tmp_path / "d"
+    assert cli(["make-data", "--out", str(out), "--sequences", "8", "--frames", "1", "--height", "16",
+                "--width", "16", "--test_sequences", "4", "--val_sequences", "2", "--balance_kinds",
+                "--quiet"]) == 0
+    split = json.loads((out / "split.json").read_text())
     kinds = {k: sorted(e["rgb_name"].split("/")[0].split("_", 1)[1] for e in v) for k, v in split.items()}
     assert kinds["test"] == ["corridor", "courtyard", "hall", "stairs"]  # one sequence of each kind
     assert len(set(kinds["val"])) == 2 and len(kinds["train"]) == 2
