@@ -61,6 +61,10 @@ def step_times(args, repeats: int = 5) -> dict:
     import jax.numpy as jnp
 
     from tofjax import multiseed, parallel, sweep, train
+    from tofjax.builders import make_train_loader
+
+    # The loop's per-seed dropout keys (train.run_training_loop): fold_in(base, step) per seed.
+    fold_per_seed = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)))
 
     spec = importlib.util.spec_from_file_location("sweep_cfg", SWEEP)
     mod = importlib.util.module_from_spec(spec)
@@ -72,11 +76,7 @@ def step_times(args, repeats: int = 5) -> dict:
     mesh = parallel.make_mesh()
     model = train.build_model(cfg)
     spe = train.resolve_steps_per_epoch(cfg)
-    d = cfg.data
-    loader = train.default_loader_fn()(d.root, d.train_split, batch_size=cfg.batch_size, num_points=d.num_points,
-                                       seed=0, train=True, input_mode=d.input_mode, num_epochs=None,
-                                       drop_remainder=True, **train.data_source_kwargs(cfg))
-    batch = parallel.shard_batch(next(iter(loader)), mesh)
+    batch = parallel.shard_batch(next(iter(make_train_loader(cfg))), mesh)
     weights = jnp.asarray([0.8, 0.16, 0.04], jnp.float32)
     single = train.make_train_step(model, cfg, spe, mesh)
     states = [parallel.replicate(train.create_train_state(multiseed.seed_keys(s)[0], cfg, model, spe), mesh)
@@ -86,7 +86,7 @@ def step_times(args, repeats: int = 5) -> dict:
     bases = parallel.replicate(jnp.stack([multiseed.seed_keys(s)[1] for s in seeds]), mesh)
     # Warm-up: compile (or load from the persistent cache) and run each once.
     states = [single(st, batch, weights, jax.random.PRNGKey(i))[0] for i, st in enumerate(states)]
-    stacked, m = stacked_step(stacked, batch, weights, bases, jnp.int32(0))
+    stacked, m = stacked_step(stacked, batch, weights, fold_per_seed(bases, 0))
     jax.block_until_ready((states, m))
     seq, side = [], []
     for r in range(repeats):
@@ -96,7 +96,7 @@ def step_times(args, repeats: int = 5) -> dict:
         jax.block_until_ready(m)
         seq.append(time.perf_counter() - t)
         t = time.perf_counter()
-        stacked, m = stacked_step(stacked, batch, weights, bases, jnp.int32(r + 1))
+        stacked, m = stacked_step(stacked, batch, weights, fold_per_seed(bases, r + 1))
         jax.block_until_ready(m)
         side.append(time.perf_counter() - t)
     return {"row": args.row, "seeds": len(seeds), "sequential_s": seq, "side_by_side_s": side,

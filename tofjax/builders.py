@@ -115,6 +115,26 @@ def default_loader_fn() -> Callable:
     return make_loader
 
 
+def make_train_loader(config: ml_collections.ConfigDict, *, loader_fn: Callable | None = None,
+                      start_batch: int = 0):
+    """The training loader of `config`, for a single run and for seeds side by side alike.
+
+    Shuffled, augmented (config.data.augment) and subsampled with config.seed, endless, full
+    batches only; each process loads its share of every global batch of config.batch_size
+    (parallel.local_batch_size). start_batch skips that many global batches (resuming a run
+    written by another number of processes). loader_fn defaults to the data package's
+    make_loader (CONTRACTS.md); tests pass stand-ins with the same keywords.
+    """
+    loader_fn = loader_fn or default_loader_fn()
+    d = config.data
+    extra = {"start_batch": start_batch} if start_batch else {}  # stand-in loaders need not know it
+    return loader_fn(d.root, d.train_split, batch_size=parallel.local_batch_size(config.batch_size),
+                     num_points=d.num_points, seed=config.seed, train=True, input_mode=d.input_mode,
+                     visual_keep_fraction=d.visual_keep_fraction, num_epochs=None,
+                     worker_count=d.worker_count, drop_remainder=True, augment=d.augment.to_dict(),
+                     **data_source_kwargs(config), **extra)
+
+
 def data_source_kwargs(config) -> dict:
     """What the loader needs besides the split to find and check the records (format, size)."""
     d = config.data

@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
-import logging
 import os
 import shutil
 from typing import Callable, Sequence
@@ -29,12 +28,9 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import ml_collections
-import numpy as np
 
-from tofjax import checkpointing, losses, parallel, train
-from tofjax.logging_utils import compiling
-
-log = logging.getLogger("tofjax.multiseed")
+from tofjax import checkpointing, parallel, train
+from tofjax.builders import make_train_loader
 
 
 def seed_keys(seed: int) -> tuple[jax.Array, jax.Array]:
@@ -69,14 +65,13 @@ def create_stacked_train_state(seeds: Sequence[int], config, model, steps_per_ep
     return stack_trees(states)
 
 
-def stacked_train_step(state, batch: dict, scale_weights: jax.Array, dropout_bases: jax.Array,
-                       step: jax.Array, *, model, loss_cfg, lr_fn: Callable):
-    """train.train_step of K seeds at once: state stacked (K, ...), dropout_bases (K, 2) uint32,
-    batch and scale_weights shared. Each seed's dropout key is fold_in(its base, step), as in a
-    single run. Returns (stacked state, metrics with a leading axis K)."""
+def stacked_train_step(state, batch: dict, scale_weights: jax.Array, dropout_keys: jax.Array,
+                       *, model, loss_cfg, lr_fn: Callable):
+    """train.train_step of K seeds at once: state stacked (K, ...), dropout_keys (K, 2) uint32 (this
+    step's key of each seed: train.run_training_loop folds the step into each seed's base key),
+    batch and scale_weights shared. Returns (stacked state, metrics with a leading axis K)."""
     one = functools.partial(train.train_step, model=model, loss_cfg=loss_cfg, lr_fn=lr_fn)
-    keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(dropout_bases, step)
-    return jax.vmap(one, in_axes=(0, None, None, 0))(state, batch, scale_weights, keys)
+    return jax.vmap(one, in_axes=(0, None, None, 0))(state, batch, scale_weights, dropout_keys)
 
 
 def make_stacked_train_step(model, config, steps_per_epoch: int, mesh):
@@ -85,7 +80,7 @@ def make_stacked_train_step(model, config, steps_per_epoch: int, mesh):
     rep, bsh = parallel.replicated(mesh), parallel.batch_sharding(mesh)
     fn = functools.partial(stacked_train_step, model=model, loss_cfg=config.loss,
                            lr_fn=train.learning_rate_fn(config, steps_per_epoch))
-    return jax.jit(fn, in_shardings=(rep, bsh, rep, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,))
+    return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,))
 
 
 def seed_config(config: ml_collections.ConfigDict, seed: int) -> ml_collections.ConfigDict:
@@ -102,11 +97,11 @@ def train_seeds_in_parallel(config: ml_collections.ConfigDict, seeds: Sequence[i
     checkpoint of seed_workdirs[i] (config.seed = seeds[i]) and the group's checkpoints are
     removed. Validation during training is not run (config.eval_every_epochs is ignored): the
     sweep evaluates every seed afterwards. Returns the stacked final TrainState.
+
+    The loader is a single run's (builders.make_train_loader of the first seed's config) and the
+    loop is train.run_training_loop; only the state (stacked init), the step and the final
+    unstacking are this module's.
     """
-    from tqdm.auto import tqdm
-
-    from tofjax.logging_utils import MetricWriter
-
     seeds = [int(s) for s in seeds]
     if len(seeds) != len(seed_workdirs) or not seeds:
         raise ValueError(f"train_seeds_in_parallel: {len(seeds)} seeds for {len(seed_workdirs)} workdirs")
@@ -115,73 +110,34 @@ def train_seeds_in_parallel(config: ml_collections.ConfigDict, seeds: Sequence[i
     group_config = seed_config(config, seeds[0])  # the loader (data order) is the first seed's
     train.validate_config(group_config)
     mesh = parallel.make_mesh()
-    loader_fn = loader_fn or train.default_loader_fn()
     model = model if model is not None else train.build_model(group_config)
     spe = train.resolve_steps_per_epoch(group_config)
-    total = config.num_train_steps if config.num_train_steps > 0 else config.num_epochs * spe
     os.makedirs(group_workdir, exist_ok=True)
     _write_group_note(group_workdir, seeds, seed_workdirs)
     manager = checkpointing.make_manager(group_workdir, keep=1, keep_best=0)
-    d = group_config.data
-    train_ds = loader_fn(d.root, d.train_split, batch_size=config.batch_size, num_points=d.num_points,
-                         seed=group_config.seed, train=True, input_mode=d.input_mode,
-                         visual_keep_fraction=d.visual_keep_fraction, num_epochs=None,
-                         worker_count=d.worker_count, drop_remainder=True,
-                         **train.data_source_kwargs(group_config))
-    start = 0
     if manager.latest_step() is not None:
         train.check_resume_config(manager, group_config, allow_config_change=False)
+
+    def abstract_state():
         single = train.abstract_train_state(group_config, model, spe, mesh)
         rep = parallel.replicated(mesh)
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct((len(seeds),) + x.shape, x.dtype, sharding=rep),
-                                single)
-        manager, state, start, data_it = train.restore_newest_intact(
-            manager, abstract, lambda: iter(train_ds), group_config, group_workdir)
-        log.info("resumed the seed group %s at step %d", group_workdir, start)
-    else:
-        data_it = iter(train_ds)
-        with compiling(f"the model's initialisation ({len(seeds)} seeds)"):
-            state = parallel.replicate(create_stacked_train_state(seeds, group_config, model, spe), mesh)
-    dropout_bases = parallel.replicate(jnp.stack([seed_keys(s)[1] for s in seeds]), mesh)
+        return jax.tree.map(lambda x: jax.ShapeDtypeStruct((len(seeds),) + x.shape, x.dtype, sharding=rep), single)
+
+    manager, state, start, data_it = train.restore_or_init(
+        manager, group_config, group_workdir, mesh=mesh, abstract_state=abstract_state,
+        init_state=lambda: create_stacked_train_state(seeds, group_config, model, spe),
+        make_loader=lambda start_batch=0: make_train_loader(group_config, loader_fn=loader_fn,
+                                                            start_batch=start_batch),
+        what=f"the model's initialisation ({len(seeds)} seeds)")
     p_step = make_stacked_train_step(model, group_config, spe, mesh)
-    ckpt_every = config.checkpoint_every_steps if config.checkpoint_every_steps > 0 else spe
-    sched = [tuple(r) for r in config.loss.scale_weights]
-    writers = [MetricWriter(wd, "train", resume_step=start) for wd in seed_workdirs]
-    skipped = np.zeros(len(seeds), np.int64)
-    try:
-        bar = tqdm(range(start, total), initial=start, total=total, desc=f"train seeds {seeds}",
-                   disable=not progress)
-        batch = parallel.shard_batch(next(data_it), mesh) if start < total else None
-        for step in bar:
-            epoch = step // spe
-            scale_weights = losses.scale_weights_for_epoch(epoch, sched)
-            weights = jnp.asarray(scale_weights, jnp.float32)
-            first = step == start
-            with compiling(f"the train step of {len(seeds)} seeds side by side") if first else contextlib.nullcontext():
-                state, m = p_step(state, batch, weights, dropout_bases, jnp.asarray(step, jnp.int32))
-            done = step + 1
-            if config.on_nonfinite == "stop" or done % config.log_every_steps == 0 or done == total:
-                m = parallel.fetch(m)
-                bad = ~m["finite"].astype(bool)
-                if bad.any() and config.on_nonfinite == "stop":
-                    raise train.NonFiniteError(f"step {done}: non-finite loss or gradient for seed(s) "
-                                               f"{[s for s, b in zip(seeds, bad) if b]}; stopping")
-                skipped += bad
-                for i, w in enumerate(writers):
-                    w.write_scalars(done, {**{k: v[i] for k, v in m.items()}, "epoch": epoch + 1,
-                                           "skipped_steps": skipped[i],
-                                           **dict(zip(("w_full", "w_half", "w_quarter"), scale_weights))})
-                bar.set_postfix(loss=" ".join(f"{float(v):.4f}" for v in m["loss"]))
-            if done % ckpt_every == 0 or done == total:
-                checkpointing.save(manager, done, state, data_it, group_config)
-            if done < total:
-                batch = parallel.shard_batch(next(data_it), mesh)
-    finally:
-        for w in writers:
-            w.close()
-    manager.wait_until_finished()
-    manager.close()
+    dropout_bases = jnp.stack([seed_keys(s)[1] for s in seeds])
+    with contextlib.ExitStack() as stack:
+        logs = [stack.enter_context(train.metric_writer(wd, "train", resume_step=start)) for wd in seed_workdirs]
+        state = train.run_training_loop(state, p_step, data_it, config=group_config, mesh=mesh, manager=manager,
+                                        steps_per_epoch=spe, start=start, dropout_base=dropout_bases,
+                                        train_logs=logs, seeds=seeds, progress=progress)
     # Each seed's own run folder: its final state under its own config, the shared data position.
+    total = train.total_train_steps(group_config, spe)
     for i, (s, wd) in enumerate(zip(seeds, seed_workdirs)):
         own = seed_config(config, s)
         m = checkpointing.make_manager(wd, own.keep_checkpoints, own.keep_best)

@@ -2,7 +2,8 @@
 
 `train_and_evaluate(config, workdir)` is the whole run: build model and loader, restore the latest
 checkpoint in WORKDIR if any (exactly: weights, optimiser, step and data position), train with
-progress bar + JSONL/TensorBoard logs, validate, checkpoint, repeat.
+progress bar + JSONL/TensorBoard logs, validate, checkpoint, repeat. `run_training_loop` is the
+loop, shared with seeds side by side (tofjax.multiseed), whose state is K stacked seeds.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import functools
 import logging
 import os
 import sys
-from typing import Callable
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +25,7 @@ from tofjax.builders import (  # noqa: F401  (re-exported: train.build_model etc
     TrainState, abstract_train_state, build_model, create_train_state, data_source_kwargs,
     default_loader_fn, dummy_batch, learning_rate_fn, make_optimizer, model_config_from,
     num_train_samples, resolve_steps_per_epoch, train_state_from_variables)
+from tofjax.builders import make_train_loader
 from tofjax.errors import ConfigError, NonFiniteError  # noqa: F401  (re-exported)
 from tofjax.evaluate import eval_step  # noqa: F401  (re-exported)
 from tofjax.logging_utils import compiling
@@ -113,6 +115,11 @@ def make_train_step(model, config, steps_per_epoch: int, mesh):
     return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,))
 
 
+def total_train_steps(config, steps_per_epoch: int) -> int:
+    """config.num_train_steps if set (> 0), else config.num_epochs epochs of steps_per_epoch."""
+    return int(config.num_train_steps) if config.num_train_steps > 0 else int(config.num_epochs) * steps_per_epoch
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model=None,
                        loader_fn: Callable | None = None, progress: bool = True,
                        allow_config_change: bool = False) -> TrainState:
@@ -121,116 +128,162 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
     model / loader_fn default to ToFormer(config.model) and tofjax.data.pipeline.make_loader; tests
     pass small stand-ins. Logs: WORKDIR/train.jsonl, WORKDIR/val.jsonl, WORKDIR/tb/.
     Resuming: see `check_resume_config` (changed fields) and `restore_newest_intact` (a corrupt
-    latest checkpoint).
+    latest checkpoint). The loop itself is `run_training_loop`.
     """
-    from tqdm.auto import tqdm
-
     from tofjax.evaluate import Evaluator
-    from tofjax.logging_utils import MetricWriter
 
     validate_config(config)
     os.makedirs(workdir, exist_ok=True)
     manager = checkpointing.make_manager(workdir, config.keep_checkpoints, config.keep_best)
-    latest = manager.latest_step()
-    if latest is not None:  # another model, or silently other numbers, are refused before any work
+    if manager.latest_step() is not None:  # another model, or silently other numbers, are refused before any work
         check_resume_config(manager, config, allow_config_change)
     mesh = parallel.make_mesh()
-    loader_fn = loader_fn or default_loader_fn()
     model = model if model is not None else build_model(config)
     spe = resolve_steps_per_epoch(config)
-    total = config.num_train_steps if config.num_train_steps > 0 else config.num_epochs * spe
-
-    def make_train_loader(start_batch: int = 0):
-        extra = {"start_batch": start_batch} if start_batch else {}
-        return loader_fn(config.data.root, config.data.train_split,
-                         batch_size=parallel.local_batch_size(config.batch_size),
-                         num_points=config.data.num_points, seed=config.seed, train=True,
-                         input_mode=config.data.input_mode,
-                         visual_keep_fraction=config.data.visual_keep_fraction, num_epochs=None,
-                         worker_count=config.data.worker_count, drop_remainder=True,
-                         augment=config.data.augment.to_dict(), **data_source_kwargs(config), **extra)
-
-    key = jax.random.PRNGKey(config.seed)
-    init_key, dropout_base = jax.random.split(key)
-    start = 0
-    if latest is not None:  # resume: restore into the abstract state, no init compile needed
-        manager, state, start, data_it = restore_newest_intact(
-            manager, abstract_train_state(config, model, spe, mesh), lambda: iter(make_train_loader()),
-            config, workdir)
-        step_dir = os.path.join(str(manager.directory), str(start))
-        if os.path.isdir(os.path.join(step_dir, "dataset")) and not checkpointing.has_data_position(step_dir):
-            # Written by another number of processes: the global data order is the same, so the
-            # position follows from the step.
-            data_it = iter(make_train_loader(start_batch=start))
-        log.info("resumed %s at step %d", workdir, start)
-    else:
-        data_it = iter(make_train_loader())
-        with compiling("the model's initialisation"):
-            state = parallel.replicate(create_train_state(init_key, config, model, spe), mesh)
+    init_key, dropout_base = jax.random.split(jax.random.PRNGKey(config.seed))
+    manager, state, start, data_it = restore_or_init(
+        manager, config, workdir, mesh=mesh,
+        abstract_state=lambda: abstract_train_state(config, model, spe, mesh),
+        init_state=lambda: create_train_state(init_key, config, model, spe),
+        make_loader=lambda start_batch=0: make_train_loader(config, loader_fn=loader_fn, start_batch=start_batch))
     p_train = make_train_step(model, config, spe, mesh)
     evaluator = Evaluator(config, model, mesh, loader_fn) if config.eval_every_epochs > 0 else None
-    ckpt_every = config.checkpoint_every_steps if config.checkpoint_every_steps > 0 else spe
+    with metric_writer(workdir, "train", resume_step=start) as train_log, \
+            metric_writer(workdir, "val", resume_step=start) as val_log:
+
+        def validate(state: TrainState, step: int) -> dict:
+            results, _ = evaluator.run({"params": state.params, "batch_stats": state.batch_stats},
+                                       split=config.data.val_split, protocol=_protocol_of(config),
+                                       max_batches=config.eval_max_batches, progress=progress)
+            metrics = {k: float(v) for k, v in results["model"]["metrics"].items()}
+            val_log.write_scalars(step, metrics)
+            return metrics
+
+        return run_training_loop(state, p_train, data_it, config=config, mesh=mesh, manager=manager,
+                                 steps_per_epoch=spe, start=start, dropout_base=dropout_base,
+                                 train_logs=[train_log], validate=validate if evaluator is not None else None,
+                                 progress=progress)
+
+
+def restore_or_init(manager, config, workdir: str, *, mesh, abstract_state: Callable, init_state: Callable,
+                    make_loader: Callable, what: str = "the model's initialisation"):
+    """A run's state and training iterator at its first step, one seed or K stacked alike.
+
+    With a checkpoint in `manager`: restored exactly from the newest intact one (weights,
+    optimiser, step, data position) into abstract_state() (shapes only: no init compile).
+    Without: init_state() replicated on `mesh` and a fresh iterator. make_loader(start_batch=0)
+    builds the training loader. Returns (manager, state, start step, data iterator).
+    """
+    if manager.latest_step() is None:
+        data_it = iter(make_loader())
+        with compiling(what):
+            state = parallel.replicate(init_state(), mesh)
+        return manager, state, 0, data_it
+    manager, state, start, data_it = restore_newest_intact(
+        manager, abstract_state(), lambda: iter(make_loader()), config, workdir)
+    step_dir = os.path.join(str(manager.directory), str(start))
+    if os.path.isdir(os.path.join(step_dir, "dataset")) and not checkpointing.has_data_position(step_dir):
+        # Written by another number of processes: the global data order is the same, so the
+        # position follows from the step.
+        data_it = iter(make_loader(start_batch=start))
+    log.info("resumed %s at step %d", workdir, start)
+    return manager, state, start, data_it
+
+
+# Seeds side by side: each seed's dropout key is fold_in(its own base, step), as in its single run.
+_fold_in_per_seed = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)))
+
+
+def run_training_loop(state, p_step, data_it, *, config: ml_collections.ConfigDict, mesh, manager,
+                      steps_per_epoch: int, start: int, dropout_base: jax.Array, train_logs: Sequence,
+                      seeds: Sequence[int] | None = None, validate: Callable | None = None,
+                      progress: bool = True):
+    """Steps start .. total (`total_train_steps`) of one run, or of K seeds side by side.
+
+    state: a TrainState, or K of them stacked (leading axis K on every leaf) when `seeds` names
+    the K seeds. p_step(state, batch, scale_weights (3,), dropout_key) -> (state, metrics): the
+    jitted step (`make_train_step`, or multiseed's stacked step), dropout_key (2,) uint32 or
+    (K, 2) stacked, and then every metric with a leading axis K. dropout_base: the run's dropout
+    base key, (K, 2) stacked; step s uses fold_in(base, s). data_it: the training iterator at
+    batch `start`, saved with each checkpoint. train_logs: one MetricWriter per seed (one for a
+    single state). validate(state, step) -> {metric: value}: at the end of every
+    config.eval_every_epochs-th epoch and at the last step; its "rmse" ranks the checkpoints.
+    `manager` (checkpoints written with `config`) is waited for and closed at the end.
+    Returns the final state.
+    """
+    from tqdm.auto import tqdm
+
+    stacked = seeds is not None
+    k = len(seeds) if stacked else 1
+    if len(train_logs) != k:
+        raise ValueError(f"run_training_loop: {len(train_logs)} train logs for {k} seed(s)")
+    total = total_train_steps(config, steps_per_epoch)
+    fold = _fold_in_per_seed if stacked else jax.random.fold_in
+    ckpt_every = config.checkpoint_every_steps if config.checkpoint_every_steps > 0 else steps_per_epoch
     sched = [tuple(r) for r in config.loss.scale_weights]
-    skipped = 0
-    primary = parallel.is_primary()  # logs and progress bars from process 0 only
-    writer = MetricWriter if primary else _NoMetrics
-    with writer(workdir, "train", resume_step=start) as train_log, \
-            writer(workdir, "val", resume_step=start) as val_log:
-        bar = tqdm(range(start, total), initial=start, total=total, desc="train",
-                   disable=not (progress and primary))
-        # No host round trip per step: steps are dispatched asynchronously, the next batch is
-        # loaded and put on the devices while the current step runs, and the metrics (the
-        # non-finite flags of every step since the last read included) are read at log steps.
-        # on_nonfinite="stop" reads the flag every step, since it must stop at that step.
-        batch = parallel.shard_batch(next(data_it), mesh) if start < total else None
-        pending: list = []  # the device-side `finite` flag of each step since the last read
-        for step in bar:
-            epoch = step // spe
-            scale_weights = losses.scale_weights_for_epoch(epoch, sched)
-            weights = jnp.asarray(scale_weights, jnp.float32)
-            step_key = jax.random.fold_in(dropout_base, step)
-            if step == start:  # compiled ahead, then every process waits for the slowest
-                with compiling("the train step"):
-                    p_train = p_train.lower(state, batch, weights, step_key).compile()
-                parallel.barrier("train step compiled")
-            state, m = p_train(state, batch, weights, step_key)
-            pending.append(m["finite"])
-            done = step + 1
-            log_now = done % config.log_every_steps == 0 or done == total
-            if log_now or config.on_nonfinite == "stop":
-                bad = [done - len(pending) + 1 + i for i, ok in enumerate(parallel.fetch(pending)) if not ok]
-                pending = []
-                if bad:
-                    skipped += len(bad)
-                    msg = f"step {', '.join(map(str, bad))}: non-finite loss or gradient"
-                    if config.on_nonfinite == "stop":
-                        raise NonFiniteError(msg + "; stopping (config.on_nonfinite='stop')")
-                    log.warning("%s; update skipped (%d so far)", msg, skipped)
-                if log_now or bad:
-                    m = parallel.fetch(m)
-                    train_log.write_scalars(done, {**m, "epoch": epoch + 1, "skipped_steps": skipped,
-                                                   **dict(zip(("w_full", "w_half", "w_quarter"),
-                                                              scale_weights))})
-                    bar.set_postfix(loss=f"{float(m['loss']):.4f}", epoch=epoch + 1)
-            end_of_epoch = done % spe == 0
-            val_metrics = None
-            if evaluator is not None and ((end_of_epoch and (epoch + 1) % config.eval_every_epochs == 0)
-                                          or done == total):
-                results, _ = evaluator.run({"params": state.params, "batch_stats": state.batch_stats},
-                                           split=config.data.val_split, protocol=_protocol_of(config),
-                                           max_batches=config.eval_max_batches, progress=progress)
-                val_metrics = {k: float(v) for k, v in results["model"]["metrics"].items()}
-                val_log.write_scalars(done, val_metrics)
-            if done % ckpt_every == 0 or done == total or val_metrics is not None:
-                # Before the next batch is drawn: the saved data position is `done` batches.
-                checkpointing.save(manager, done, state, data_it, config,
-                                   metrics={"rmse": val_metrics["rmse"]}
-                                   if val_metrics and np.isfinite(val_metrics["rmse"]) else None)
-            if done < total:
-                batch = parallel.shard_batch(next(data_it), mesh)
+    skipped = np.zeros(k, np.int64)  # per seed
+    bar = tqdm(range(start, total), initial=start, total=total,
+               desc=f"train seeds {list(seeds)}" if stacked else "train",
+               disable=not (progress and parallel.is_primary()))  # progress from process 0 only
+    # No host round trip per step: steps are dispatched asynchronously, the next batch is
+    # loaded and put on the devices while the current step runs, and the metrics (the
+    # non-finite flags of every step since the last read included) are read at log steps.
+    # on_nonfinite="stop" reads the flag every step, since it must stop at that step.
+    batch = parallel.shard_batch(next(data_it), mesh) if start < total else None
+    pending: list = []  # the device-side `finite` flag(s) of each step since the last read
+    for step in bar:
+        epoch = step // steps_per_epoch
+        scale_weights = losses.scale_weights_for_epoch(epoch, sched)
+        weights = jnp.asarray(scale_weights, jnp.float32)
+        step_key = fold(dropout_base, step)
+        if step == start:  # compiled ahead, then every process waits for the slowest
+            with compiling(f"the train step of {k} seeds side by side" if stacked else "the train step"):
+                p_step = p_step.lower(state, batch, weights, step_key).compile()
+            parallel.barrier("train step compiled")
+        state, m = p_step(state, batch, weights, step_key)
+        pending.append(m["finite"])
+        done = step + 1
+        log_now = done % config.log_every_steps == 0 or done == total
+        if log_now or config.on_nonfinite == "stop":
+            flags = np.asarray(parallel.fetch(pending), bool).reshape(len(pending), k)  # (steps, seeds)
+            pending = []
+            skipped += (~flags).sum(0)
+            bad = [done - len(flags) + 1 + i for i in np.flatnonzero(~flags.all(1))]
+            if bad:
+                who = f" for seed(s) {[s for s, b in zip(seeds, ~flags.all(0)) if b]}" if stacked else ""
+                msg = f"step {', '.join(map(str, bad))}: non-finite loss or gradient{who}"
+                if config.on_nonfinite == "stop":
+                    raise NonFiniteError(msg + "; stopping (config.on_nonfinite='stop')")
+                log.warning("%s; update skipped (%s so far)", msg, " ".join(map(str, skipped)))
+            if log_now:
+                m = parallel.fetch(m)
+                rows = [{name: v[i] for name, v in m.items()} for i in range(k)] if stacked else [m]
+                for row, count, train_log in zip(rows, skipped, train_logs):
+                    train_log.write_scalars(done, {**row, "epoch": epoch + 1, "skipped_steps": count,
+                                                   **dict(zip(("w_full", "w_half", "w_quarter"), scale_weights))})
+                bar.set_postfix(loss=" ".join(f"{float(r['loss']):.4f}" for r in rows), epoch=epoch + 1)
+        end_of_epoch = done % steps_per_epoch == 0
+        val_metrics = None
+        if validate is not None and ((end_of_epoch and (epoch + 1) % config.eval_every_epochs == 0)
+                                     or done == total):
+            val_metrics = validate(state, done)
+        if done % ckpt_every == 0 or done == total or val_metrics is not None:
+            # Before the next batch is drawn: the saved data position is `done` batches.
+            checkpointing.save(manager, done, state, data_it, config,
+                               metrics={"rmse": val_metrics["rmse"]}
+                               if val_metrics and np.isfinite(val_metrics["rmse"]) else None)
+        if done < total:
+            batch = parallel.shard_batch(next(data_it), mesh)
     manager.wait_until_finished()
     manager.close()
     return state
+
+
+def metric_writer(workdir: str, name: str, *, resume_step: int):
+    """WORKDIR/<name>.jsonl's MetricWriter in process 0; one that writes nothing in the others."""
+    from tofjax.logging_utils import MetricWriter
+
+    return MetricWriter(workdir, name, resume_step=resume_step) if parallel.is_primary() else _NoMetrics()
 
 
 class _NoMetrics:
