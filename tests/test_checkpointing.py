@@ -136,7 +136,7 @@ _OLD_ROWS = {
 
 def _old_row_config(row):
     cfg = tiny_config()
-    for field in ("use_dyspn", "use_stage0_lgfi", "branch3d_interaction"):
+    for field in ("use_dyspn", "use_stage0_lgfi", "branch3d_interaction", "init"):
         del cfg.model[field]
     for key, value in _OLD_ROWS[row].items():
         cfg.model[key] = value
@@ -167,7 +167,8 @@ def test_old_full_model_workdir_still_loads(tmp_path, state):
     checkpointing.save(mgr, 1, state, None, _old_row_config("F"))
     mgr.wait_until_finished()
     saved = checkpointing.read_config(checkpointing.make_manager(str(tmp_path)), 1)
-    assert saved["model"] == checkpointing._config_json(_row_config("F"))["model"]
+    # Written before model.init existed: initialised with what is now the "flax" scheme.
+    assert saved["model"] == {**checkpointing._config_json(_row_config("F"))["model"], "init": "flax"}
     restored, step = checkpointing.restore(checkpointing.make_manager(str(tmp_path)), None, state,
                                            config=_row_config("F"))
     assert step == 1

@@ -49,10 +49,12 @@ def test_expected_errors_are_still_the_builtins_callers_catch():
 def test_every_model_field_is_a_config_field(capsys):
     from tofjax.models.toformer import model_config
 
-    assert train_cmd.main(["--config", DEMO, "--config.model.dcn_modulation_init=0",
-                           "--config.model.drop_path_rate=0.1", "--print_config"]) == 0
+    assert train_cmd.main(["--config", DEMO, "--config.model.dcn_modulation_init=0.5",
+                           "--config.model.init=flax", "--config.model.drop_path_rate=0.1",
+                           "--print_config"]) == 0
     out = capsys.readouterr().out.splitlines()
-    assert "model.dcn_modulation_init=0.0" in out and "model.drop_path_rate=0.1" in out
+    assert "model.dcn_modulation_init=0.5" in out and "model.drop_path_rate=0.1" in out
+    assert "model.init='flax'" in out
     for field in model_config():
         assert any(line.startswith(f"model.{field}=") for line in out), field
 

@@ -25,8 +25,9 @@ ITEMS = ("state", "dataset", "config")
 # Config sections that fix the shapes or meaning of the saved arrays; a checkpoint written under
 # other values cannot be resumed or evaluated with this config.
 COMPAT_SECTIONS = ("model",)
-# Model fields that change how, not what, is computed: a run may resume with another value.
-NON_STRUCTURAL = {"model": {"knn_block_size"}}
+# Model fields that change how, not what, is computed, or only where training started (init):
+# another value reads the same arrays. (Resuming with another init is still a changed field.)
+NON_STRUCTURAL = {"model": {"knn_block_size", "init", "dcn_modulation_init"}}
 # Fields a resumed run may change without a word: they decide how often it logs and saves, how
 # many checkpoints it keeps, how many workers read the data (bit-identical batches) and how long
 # it goes on (the schedule depends on the epoch, not on the total), never the numbers of the
@@ -149,8 +150,12 @@ LEGACY_SWITCHES = ("use_spn", "use_mxca", "use_jpp")
 
 
 def upgrade_legacy_model_section(model: dict) -> dict:
-    """A saved model section with the old ablation switches, in today's fields.
+    """A saved model section of an older tofjax, in today's fields.
 
+    Without `init` the run was initialised with what is now the "flax" scheme
+    (models.initializers), so the section says so.
+
+    With the old ablation switches:
     Settings that built a network that still exists are translated: on (the full model F:
     converted reference weights and their fine-tunings), use_jpp=False (now "sparse_to_dense":
     the same layers and output), and use_mxca without the 3D branch (it changed nothing there).
@@ -158,6 +163,8 @@ def upgrade_legacy_model_section(model: dict) -> dict:
     has, so that `check_compatible` refuses them with its usual message and building the model
     from them fails on the unknown field.
     """
+    if "init" not in model:
+        model = {**model, "init": "flax"}
     if not any(key in model for key in LEGACY_SWITCHES):
         return model
     model = dict(model)

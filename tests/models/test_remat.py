@@ -12,6 +12,7 @@ import pytest
 from tofjax.models.branch3d import DCNv4
 from tofjax.models.decoder import UpBlock
 from tofjax.models.encoder import Stage
+from tofjax.models.initializers import Inits
 from tofjax.models.layers import BasicBlock, rematted
 from tofjax.models.spn import DySPN
 
@@ -37,7 +38,7 @@ def _assert_same(a, b):
     (lambda remat: rematted(BasicBlock, remat)(16, stride=2, ratio=4), (2, 16, 24, 8), True),
     (lambda remat: Stage((1, 2), use_pos_emb=True, remat=remat), (2, 8, 12, 16), True),
     (lambda remat: UpBlock(8, 4, remat), (2, 6, 8, 16), True),
-    (lambda remat: rematted(DCNv4, remat, ())(modulation_init=1 / 9), (2, 8, 12, 16), False),
+    (lambda remat: rematted(DCNv4, remat, ())(inits=Inits(dcn_modulation=1 / 9)), (2, 8, 12, 16), False),
 ], ids=["BasicBlock", "Stage", "UpBlock", "DCNv4"])
 def test_block_gradients_do_not_depend_on_remat(make, shape, train):
     x = jax.random.normal(jax.random.PRNGKey(0), shape)

@@ -22,7 +22,9 @@ import jax
 import jax.numpy as jnp
 
 from tofjax.errors import ConfigError
-from tofjax.models.layers import CoordAtt, batch_norm, compute_dtype, conv, remat_mode, rematted
+from tofjax.models.initializers import Inits, dcn_offset_mask_bias, inits_for
+from tofjax.models.layers import (ENCODER_INITS, CoordAtt, batch_norm, compute_dtype, conv, dense,
+                                  remat_mode, rematted)
 from tofjax.ops import graph, knn as knn_ops, sampling, scatter
 from tofjax.ops.reduce import max_reduce
 
@@ -51,45 +53,40 @@ class EdgeConv(nn.Module):
     """
     features: int
     dtype: Any = jnp.float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, f, idx, mask, train: bool = False):
         edges = graph.edge_features(f, idx)                       # (B, N, k, 2C)
-        y = conv(self.features, 1, "0", use_bias=False, dtype=self.dtype)(edges)
+        y = conv(self.features, 1, "0", use_bias=False, dtype=self.dtype, inits=self.inits)(edges)
         y = batch_norm(train, "1")(y, mask=mask[:, :, None, None])
         return max_reduce(nn.leaky_relu(y, 0.2), 2)               # (B, N, C_out)
-
-
-def _offset_mask_bias_init(groups: int, modulation: float):
-    """Zero offsets; every modulation scalar `modulation` (the reference's init is all zeros)."""
-    def init(key, shape, dtype=jnp.float32):
-        del key
-        is_mod = (jnp.arange(shape[0]) % 27 >= 18) & (jnp.arange(shape[0]) < groups * 27)
-        return jnp.where(is_mod, modulation, 0.0).astype(dtype)
-    return init
 
 
 class DCNv4(nn.Module):
     """DCNv4 (3x3, `groups` groups, no softmax): value_proj, offset_mask, sampling, output_proj.
 
     offset_mask has ceil(groups * 27 / 8) * 8 outputs (112 for 4 groups; the last 4 unused).
-    Its weights start at zero. With the reference's all-zero bias the modulation is zero, the
-    layer's output is constant and, behind a train-mode BatchNorm, no gradient reaches the 3D
-    branch at all; `modulation_init` 1/9 (the tofjax default) starts each group as a 3x3 mean.
+    At init (`inits`, models.initializers) the reference's DCNv4 zeroes every bias and its
+    encoder's `_init_weights` then re-draws all three weights (offset_mask included)
+    kaiming_normal(fan_out): offsets and modulation start small and random, not zero. The
+    modulation bias is `inits.dcn_modulation` (model.dcn_modulation_init, 0 as the reference).
     """
     groups: int = DCN_GROUPS
-    modulation_init: float = 0.0
     dtype: Any = jnp.float32  # value and output projections; offsets and modulation: float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x):
         c = x.shape[-1]
         n_om = -(-self.groups * 27 // 8) * 8
-        value = nn.Dense(c, dtype=self.dtype, name="value_proj")(x).astype(jnp.float32)
-        om = nn.Dense(n_om, kernel_init=nn.initializers.zeros,
-                      bias_init=_offset_mask_bias_init(self.groups, self.modulation_init),
+        value = nn.Dense(c, dtype=self.dtype, kernel_init=self.inits.kernel("dense"),
+                         bias_init=self.inits.dcn_bias(), name="value_proj")(x).astype(jnp.float32)
+        om = nn.Dense(n_om, kernel_init=self.inits.dcn_offset_mask_kernel(),
+                      bias_init=dcn_offset_mask_bias(self.groups, self.inits.dcn_modulation),
                       name="offset_mask")(x)
-        return nn.Dense(c, dtype=self.dtype, name="output_proj")(
+        return nn.Dense(c, dtype=self.dtype, kernel_init=self.inits.kernel("dense"),
+                        bias_init=self.inits.dcn_bias(), name="output_proj")(
             sampling.dcnv4_sample(value, om, self.groups))
 
 
@@ -110,8 +107,9 @@ class Branch3D(nn.Module):
         b, h, w, _ = enc_0.shape
         mask = jnp.ones(points.shape[:2], bool) if point_mask is None else point_mask.astype(bool)
         dtype = compute_dtype(cfg)
-        f2d = conv(24, 3, "preConv.0", dtype=dtype)(enc_0)
-        f2d = CoordAtt(name="preConv.1")(f2d, train)
+        inits = inits_for(cfg, "encoder")  # the reference's _init_weights covers the 3D branch
+        f2d = conv(24, 3, "preConv.0", dtype=dtype, inits=inits)(enc_0)
+        f2d = CoordAtt(inits=inits, name="preConv.1")(f2d, train)
         pixels = scatter.point_pixels(points)
         # Named scopes label the kernels' ops in profiles (experiments/bench_train.py).
         with jax.named_scope("point_gather"):
@@ -130,16 +128,16 @@ class Branch3D(nn.Module):
             extras[f"knn_idx_{i + 1}"] = idx
             extras[f"knn_features_{i + 1}"] = f
             # The first EdgeConv reads raw pixel offsets and metres: float32 always.
-            f = EdgeConv(width, jnp.float32 if i == 0 else dtype, name=f"conv{i + 1}")(
+            f = EdgeConv(width, jnp.float32 if i == 0 else dtype, inits, name=f"conv{i + 1}")(
                 f, idx, mask, train)
             layer_outputs.append(f)
 
-        desc = nn.Dense(256, use_bias=False, dtype=dtype, name="linear4.0")(
+        desc = dense(256, "linear4.0", use_bias=False, dtype=dtype, inits=inits)(
             jnp.concatenate(layer_outputs, -1))
-        desc = nn.Dense(64, use_bias=False, dtype=dtype, name="linear4.1")(desc)  # (B, N, 64)
+        desc = dense(64, "linear4.1", use_bias=False, dtype=dtype, inits=inits)(desc)  # (B, N, 64)
         desc = desc.astype(jnp.float32)  # scatter-sums and the channel softmax in float32
-        project = [conv(64, 1, "conv7.0", use_bias=False, dtype=dtype),
-                   conv(32, 1, "conv7.1", use_bias=False, dtype=dtype)]
+        project = [conv(64, 1, "conv7.0", use_bias=False, dtype=dtype, inits=inits),
+                   conv(32, 1, "conv7.1", use_bias=False, dtype=dtype, inits=inits)]
         cells = (h // 2, w // 2)
         if cfg.branch3d_interaction == "sparse_to_dense":
             # (B, N, 1, C) "images" of points: the same conv7 parameters as in "jpp".
@@ -151,7 +149,6 @@ class Branch3D(nn.Module):
         with jax.named_scope("jpp"):
             grid = jax.nn.softmax(scatter.jpp_pool(desc, pixels, mask, cells), axis=-1)  # (B, H/2, W/2, 64)
         for name in ("dcn5", "dcn6"):
-            grid = rematted(DCNv4, remat_mode(cfg), ())(
-                modulation_init=cfg.dcn_modulation_init, dtype=dtype, name=f"{name}.0")(grid)
+            grid = rematted(DCNv4, remat_mode(cfg), ())(dtype=dtype, inits=inits, name=f"{name}.0")(grid)
             grid = nn.leaky_relu(batch_norm(train, f"{name}.1")(grid), 0.2)
         return project[1](project[0](grid)).astype(jnp.float32), extras

@@ -17,8 +17,9 @@ import jax
 import jax.numpy as jnp
 
 from tofjax.models.branch3d import Branch3D
-from tofjax.models.layers import (LN_EPS, BasicBlock, ConvBNReLU, DepthwiseConv3x3, batch_norm,
-                                  compute_dtype, conv, gelu, remat_mode, rematted)
+from tofjax.models.initializers import LAYER_SCALE_INIT, Inits, inits_for
+from tofjax.models.layers import (ENCODER_INITS, LN_EPS, BasicBlock, ConvBNReLU, DepthwiseConv3x3,
+                                  batch_norm, compute_dtype, conv, dense, gelu, remat_mode, rematted)
 from tofjax.ops import image as image_ops
 from tofjax.ops import xca as xca_ops
 
@@ -45,15 +46,16 @@ class DilatedConv(nn.Module):
     dilation: int
     drop_path_rate: float = 0.0
     dtype: Any = jnp.float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         c = x.shape[-1]
-        y = DepthwiseConv3x3(self.dilation, name="ddwconv.conv")(x)
+        y = DepthwiseConv3x3(self.dilation, self.inits, name="ddwconv.conv")(x)
         y = batch_norm(train, "bn1")(y)
-        y = nn.Dense(6 * c, dtype=self.dtype, name="pwconv1")(y)
-        y = nn.Dense(c, dtype=self.dtype, name="pwconv2")(gelu(y))
-        gamma = self.param("gamma", nn.initializers.constant(1e-6), (c,))
+        y = dense(6 * c, "pwconv1", dtype=self.dtype, inits=self.inits)(y)
+        y = dense(c, "pwconv2", dtype=self.dtype, inits=self.inits)(gelu(y))
+        gamma = self.param("gamma", nn.initializers.constant(LAYER_SCALE_INIT), (c,))
         return x + drop_path(self, gamma * y, self.drop_path_rate, train)
 
 
@@ -61,27 +63,29 @@ class XCA(nn.Module):
     """Cross-covariance attention on tokens (B, N, C) with a fused qkv projection (bias)."""
     num_heads: int = NUM_HEADS
     dtype: Any = jnp.float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, tokens):
         c = tokens.shape[-1]
         temperature = self.param("temperature", nn.initializers.ones, (self.num_heads, 1, 1))
-        qkv = nn.Dense(3 * c, dtype=self.dtype, name="qkv")(tokens).astype(jnp.float32)
+        qkv = dense(3 * c, "qkv", dtype=self.dtype, inits=self.inits)(tokens).astype(jnp.float32)
         q, k, v = xca_ops.split_heads(qkv, self.num_heads)
         # The (C/h x C/h) attention itself stays float32: L2 norms and a softmax over tokens.
         out = xca_ops.cross_covariance_attention(q, k, v, temperature)
-        return nn.Dense(c, dtype=self.dtype, name="proj")(xca_ops.merge_heads(out))
+        return dense(c, "proj", dtype=self.dtype, inits=self.inits)(xca_ops.merge_heads(out))
 
 
 class PositionalEncodingFourier(nn.Module):
     """Fourier features of the grid (64 channels) projected by a 1x1 conv to `dim`."""
     dim: int
     hidden: int = 32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, height: int, width: int):
         pos = xca_ops.fourier_position_encoding(height, width, self.hidden)
-        return conv(self.dim, 1, "token_projection")(pos[None])
+        return conv(self.dim, 1, "token_projection", inits=self.inits)(pos[None])
 
 
 class LGFI(nn.Module):
@@ -94,22 +98,23 @@ class LGFI(nn.Module):
     use_pos_emb: bool = False
     drop_path_rate: float = 0.0
     dtype: Any = jnp.float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         b, h, w, c = x.shape
         tokens = x
         if self.use_pos_emb:
-            tokens = tokens + PositionalEncodingFourier(c, name="pos_embd")(h, w)
+            tokens = tokens + PositionalEncodingFourier(c, inits=self.inits, name="pos_embd")(h, w)
         tokens = tokens.reshape(b, h * w, c)
         normed = nn.LayerNorm(epsilon=LN_EPS, name="norm_xca")(tokens)
-        attended = XCA(self.num_heads, self.dtype, name="xca")(normed)
-        gamma_xca = self.param("gamma_xca", nn.initializers.ones, (c,))
+        attended = XCA(self.num_heads, self.dtype, self.inits, name="xca")(normed)
+        gamma_xca = self.param("gamma_xca", nn.initializers.constant(self.inits.xca_layer_scale), (c,))
         tokens = tokens + gamma_xca * attended
         y = nn.LayerNorm(epsilon=LN_EPS, name="norm")(tokens)
-        y = nn.Dense(c, dtype=self.dtype, name="pwconv2")(
-            gelu(nn.Dense(6 * c, dtype=self.dtype, name="pwconv1")(y)))
-        gamma = self.param("gamma", nn.initializers.constant(1e-6), (c,))
+        y = dense(c, "pwconv2", dtype=self.dtype, inits=self.inits)(
+            gelu(dense(6 * c, "pwconv1", dtype=self.dtype, inits=self.inits)(y)))
+        gamma = self.param("gamma", nn.initializers.constant(LAYER_SCALE_INIT), (c,))
         return x + drop_path(self, (gamma * y).reshape(b, h, w, c), self.drop_path_rate, train)
 
 
@@ -125,17 +130,19 @@ class Stage(nn.Module):
     drop_path_rates: Sequence[float] | None = None
     remat: str = "none"
     dtype: Any = jnp.float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         n = len(self.dilations)
         rates = self.drop_path_rates or (0.0,) * (n + 1)
         for i, d in enumerate(self.dilations):
-            x = rematted(DilatedConv, self.remat)(d, rates[i], self.dtype, name=str(i))(x, train)
+            x = rematted(DilatedConv, self.remat)(d, rates[i], self.dtype, self.inits,
+                                                  name=str(i))(x, train)
         if not self.use_lgfi:
             return x
         return rematted(LGFI, self.remat)(NUM_HEADS, self.use_pos_emb, rates[n], self.dtype,
-                                          name=str(n))(x, train)
+                                          self.inits, name=str(n))(x, train)
 
 
 def stage_drop_path_rates(rate: float) -> list[tuple[float, ...]]:
@@ -168,18 +175,19 @@ class Encoder(nn.Module):
             x_down.append(rgbd)
 
         dtype = compute_dtype(cfg)
+        inits = inits_for(cfg, "encoder")
         # The depth input conv stays float32: bfloat16 would round metres to 3 digits.
-        f_rgb = ConvBNReLU(48, 3, bn=False, dtype=dtype, name="rgb_init")(rgb)
-        f_dep = ConvBNReLU(16, 3, bn=False, name="dep_init")(sparse_depth)
-        x = ConvBNReLU(64, 3, bn=False, dtype=dtype, name="rgbd_fusion1")(
+        f_rgb = ConvBNReLU(48, 3, bn=False, dtype=dtype, inits=inits, name="rgb_init")(rgb)
+        f_dep = ConvBNReLU(16, 3, bn=False, inits=inits, name="dep_init")(sparse_depth)
+        x = ConvBNReLU(64, 3, bn=False, dtype=dtype, inits=inits, name="rgbd_fusion1")(
             jnp.concatenate([f_rgb, f_dep], -1))
         block = rematted(BasicBlock, remat_mode(cfg))
-        x = block(64, ratio=16, dtype=dtype, name="rgbd_fusion2.0")(x, train)
-        enc_0 = block(64, ratio=16, dtype=dtype, name="rgbd_fusion2.1")(x, train)
+        x = block(64, ratio=16, dtype=dtype, inits=inits, name="rgbd_fusion2.0")(x, train)
+        enc_0 = block(64, ratio=16, dtype=dtype, inits=inits, name="rgbd_fusion2.1")(x, train)
         out = {"enc_0": enc_0}
 
-        s = block(64, stride=2, ratio=16, dtype=dtype, name="downsample_layer0.0")(enc_0, train)
-        s = block(64, ratio=16, dtype=dtype, name="downsample_layer0.1")(s, train)
+        s = block(64, stride=2, ratio=16, dtype=dtype, inits=inits, name="downsample_layer0.0")(enc_0, train)
+        s = block(64, ratio=16, dtype=dtype, inits=inits, name="downsample_layer0.1")(s, train)
         if cfg.use_branch3d:
             branch = Branch3D(cfg, name="branch3d_stage0")
             x3d, extras = branch(enc_0, points, point_mask, train, knn_override)
@@ -189,13 +197,13 @@ class Encoder(nn.Module):
             x = s                                                  # X_2d, 64
         rates = stage_drop_path_rates(cfg.drop_path_rate)
         feat = Stage(STAGE_DILATIONS[0], use_pos_emb=True, use_lgfi=cfg.use_stage0_lgfi,
-                     drop_path_rates=rates[0], remat=remat_mode(cfg), dtype=dtype,
+                     drop_path_rates=rates[0], remat=remat_mode(cfg), dtype=dtype, inits=inits,
                      name="stages.0")(x, train)
         out["enc_1"] = feat
         for i in range(1, 4):
-            s = block(STAGE_DIMS[i], stride=2, ratio=16, dtype=dtype, name=f"downsample_layer{i}.0")(
-                jnp.concatenate([s, feat, x_down[i - 1]], axis=-1), train)
+            s = block(STAGE_DIMS[i], stride=2, ratio=16, dtype=dtype, inits=inits,
+                      name=f"downsample_layer{i}.0")(jnp.concatenate([s, feat, x_down[i - 1]], axis=-1), train)
             feat = Stage(STAGE_DILATIONS[i], drop_path_rates=rates[i], remat=remat_mode(cfg),
-                         dtype=dtype, name=f"stages.{i}")(s, train)
+                         dtype=dtype, inits=inits, name=f"stages.{i}")(s, train)
             out[f"enc_{i + 1}"] = feat
         return out

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from tofjax.models.initializers import Inits
 from tofjax.ops import image as image_ops
 from tofjax.ops import norm as norm_ops
 
@@ -88,13 +89,38 @@ def batch_norm(train: bool, name: str) -> BatchNorm:
     return BatchNorm(use_running_average=not train, name=name)
 
 
+ENCODER_INITS = Inits(part="encoder")  # module defaults: the reference's (tofjax.models.initializers)
+DECODER_INITS = Inits(part="decoder")
+
+
 def conv(features: int, kernel: int, name: str, stride: int = 1, padding: int | None = None,
-         dilation: int = 1, use_bias: bool = True, dtype: Any = jnp.float32) -> nn.Conv:
-    """torch Conv2d(k, stride, padding=k//2 by default) in NHWC, computing in `dtype`."""
+         dilation: int = 1, use_bias: bool = True, dtype: Any = jnp.float32,
+         inits: Inits = ENCODER_INITS) -> Callable[[jax.Array], jax.Array]:
+    """torch Conv2d(k, stride, padding=k//2 by default) in NHWC, computing in `dtype`.
+
+    Returns the layer to call on x (B, H, W, Cin) inside a compact method: the nn.Conv is built
+    on that call, because torch's bias init needs the weight's fan_in, Cin x k x k.
+    """
     pad = kernel // 2 * dilation if padding is None else padding
-    return nn.Conv(features, (kernel, kernel), strides=(stride, stride),
-                   padding=((pad, pad), (pad, pad)), kernel_dilation=(dilation, dilation),
-                   use_bias=use_bias, dtype=dtype, name=name)
+
+    def layer(x):
+        return nn.Conv(features, (kernel, kernel), strides=(stride, stride),
+                       padding=((pad, pad), (pad, pad)), kernel_dilation=(dilation, dilation),
+                       use_bias=use_bias, dtype=dtype, kernel_init=inits.kernel("conv"),
+                       bias_init=inits.bias(x.shape[-1] * kernel * kernel), name=name)(x)
+
+    return layer
+
+
+def dense(features: int, name: str, use_bias: bool = True, dtype: Any = jnp.float32,
+          inits: Inits = ENCODER_INITS) -> Callable[[jax.Array], jax.Array]:
+    """torch Linear(Cin -> features) on the last axis; built when called (bias fan_in = Cin)."""
+
+    def layer(x):
+        return nn.Dense(features, use_bias=use_bias, dtype=dtype, kernel_init=inits.kernel("dense"),
+                        bias_init=inits.bias(x.shape[-1]), name=name)(x)
+
+    return layer
 
 
 def gelu(x: jax.Array) -> jax.Array:
@@ -112,10 +138,12 @@ class ConvBNReLU(nn.Module):
     kernel: int = 3
     bn: bool = True
     dtype: Any = jnp.float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x, train: bool = False):
-        x = conv(self.features, self.kernel, "0", use_bias=not self.bn, dtype=self.dtype)(x)
+        x = conv(self.features, self.kernel, "0", use_bias=not self.bn, dtype=self.dtype,
+                 inits=self.inits)(x)
         if self.bn:
             x = batch_norm(train, "1")(x)
         return nn.relu(x)
@@ -125,32 +153,36 @@ class _SharedMLP(nn.Module):
     """1x1 conv (C -> C/ratio), ReLU, 1x1 conv back; keys "0" and "2" as in torch's Sequential."""
     ratio: int
     dtype: Any = jnp.float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x):
         c = x.shape[-1]
-        x = nn.relu(conv(c // self.ratio, 1, "0", use_bias=False, dtype=self.dtype)(x))
-        return conv(c, 1, "2", use_bias=False, dtype=self.dtype)(x)
+        x = nn.relu(conv(c // self.ratio, 1, "0", use_bias=False, dtype=self.dtype, inits=self.inits)(x))
+        return conv(c, 1, "2", use_bias=False, dtype=self.dtype, inits=self.inits)(x)
 
 
 class ChannelAttention(nn.Module):
     """CBAM channel attention: sigmoid(fc(avg) + fc(max)) with one shared `fc`."""
     ratio: int
     dtype: Any = jnp.float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x):
-        fc = _SharedMLP(self.ratio, self.dtype, name="fc")
+        fc = _SharedMLP(self.ratio, self.dtype, self.inits, name="fc")
         avg, mx = image_ops.channel_pools(x)
         return jax.nn.sigmoid(fc(avg) + fc(mx))
 
 
 class SpatialAttention(nn.Module):
     """CBAM spatial attention: sigmoid(conv7x7([mean_c, max_c]))."""
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x):
-        return jax.nn.sigmoid(conv(1, 7, "conv1", use_bias=False)(image_ops.spatial_pools(x)))
+        return jax.nn.sigmoid(conv(1, 7, "conv1", use_bias=False, inits=self.inits)(
+            image_ops.spatial_pools(x)))
 
 
 class BasicBlock(nn.Module):
@@ -162,22 +194,25 @@ class BasicBlock(nn.Module):
     stride: int = 1
     ratio: int = 16
     dtype: Any = jnp.float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         if self.stride == 2:
             out = Conv3x3Stride2(self.features, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)),
-                                 use_bias=False, dtype=self.dtype, name="conv1")(x)
+                                 use_bias=False, dtype=self.dtype,
+                                 kernel_init=self.inits.kernel("conv"), name="conv1")(x)
         else:
             out = conv(self.features, 3, "conv1", stride=self.stride, use_bias=False,
-                       dtype=self.dtype)(x)
+                       dtype=self.dtype, inits=self.inits)(x)
         out = nn.relu(batch_norm(train, "bn1")(out))
-        out = conv(self.features, 3, "conv2", use_bias=False, dtype=self.dtype)(out)
+        out = conv(self.features, 3, "conv2", use_bias=False, dtype=self.dtype, inits=self.inits)(out)
         out = batch_norm(train, "bn2")(out)
-        out = ChannelAttention(self.ratio, self.dtype, name="ca")(out) * out
-        out = SpatialAttention(name="sa")(out) * out
+        out = ChannelAttention(self.ratio, self.dtype, self.inits, name="ca")(out) * out
+        out = SpatialAttention(self.inits, name="sa")(out) * out
         if self.stride != 1 or x.shape[-1] != self.features:
-            x = Downsample(self.features, self.stride, self.dtype, name="downsample")(x, train)
+            x = Downsample(self.features, self.stride, self.dtype, self.inits,
+                           name="downsample")(x, train)
         return nn.relu(out + x)
 
 
@@ -186,12 +221,13 @@ class Downsample(nn.Module):
     features: int
     stride: int
     dtype: Any = jnp.float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         # A 1x1 conv with stride s reads every s-th pixel: subsample first, then a stride-1
         # conv, whose gradients stay on XLA:CPU's fast path (the strided form's do not).
-        x = conv(self.features, 1, "0", use_bias=False, dtype=self.dtype)(
+        x = conv(self.features, 1, "0", use_bias=False, dtype=self.dtype, inits=self.inits)(
             x[:, ::self.stride, ::self.stride])
         return batch_norm(train, "1")(x)
 
@@ -217,27 +253,28 @@ class Conv3x3Stride2(nn.Conv):
 class CoordAtt(nn.Module):
     """Coordinate attention (reduction 32): x * a_w * a_h from pooled rows and columns."""
     reduction: int = 32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         _, h, _, c = x.shape
         mid = max(8, c // self.reduction)
         y = image_ops.coordinate_pools(x)                       # (B, H + W, 1, C)
-        y = h_swish(batch_norm(train, "bn1")(conv(mid, 1, "conv1")(y)))
+        y = h_swish(batch_norm(train, "bn1")(conv(mid, 1, "conv1", inits=self.inits)(y)))
         y_h, y_w = y[:, :h], y[:, h:]                          # (B, H, 1, mid), (B, W, 1, mid)
-        a_h = jax.nn.sigmoid(conv(c, 1, "conv_h")(y_h))        # (B, H, 1, C)
-        a_w = jax.nn.sigmoid(conv(c, 1, "conv_w")(y_w))        # (B, W, 1, C)
+        a_h = jax.nn.sigmoid(conv(c, 1, "conv_h", inits=self.inits)(y_h))        # (B, H, 1, C)
+        a_w = jax.nn.sigmoid(conv(c, 1, "conv_w", inits=self.inits)(y_w))        # (B, W, 1, C)
         return x * a_w.transpose(0, 2, 1, 3) * a_h
 
 
 class DepthwiseConv3x3(nn.Module):
     """Depthwise 3x3 conv (no bias) holding a (3, 3, C) kernel; see `ops.image.depthwise_conv3x3`."""
     dilation: int = 1
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x):
-        kernel = self.param("kernel", nn.initializers.lecun_normal(in_axis=(0, 1), out_axis=()),
-                            (3, 3, x.shape[-1]))
+        kernel = self.param("kernel", self.inits.kernel("depthwise"), (3, 3, x.shape[-1]))
         return image_ops.depthwise_conv3x3(x, kernel, self.dilation)
 
 
@@ -248,10 +285,11 @@ class ConvTransposeBNReLU(nn.Module):
     """
     features: int
     dtype: Any = jnp.float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x, train: bool = False):
-        up = ConvTranspose3x3s2(self.features, self.dtype, name="0")(x)
+        up = ConvTranspose3x3s2(self.features, self.dtype, self.inits, name="0")(x)
         return nn.relu(batch_norm(train, "1")(up))
 
 
@@ -259,17 +297,19 @@ class ConvTranspose3x3s2(nn.Module):
     """Holds the (3, 3, Cin, Cout) kernel of `ops.image.conv_transpose_3x3_s2` (no bias)."""
     features: int
     dtype: Any = jnp.float32
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x):
-        kernel = self.param("transposed_kernel", nn.initializers.lecun_normal(),
+        kernel = self.param("transposed_kernel", self.inits.kernel("transposed"),
                             (3, 3, x.shape[-1], self.features))
         return image_ops.conv_transpose_3x3_s2(x.astype(self.dtype), kernel.astype(self.dtype))
 
 
 class Conv3x3Head(nn.Module):
     """Reflection pad 1 then a 3x3 conv to one channel with bias (key "conv")."""
+    inits: Inits = ENCODER_INITS
 
     @nn.compact
     def __call__(self, x):
-        return conv(1, 3, "conv", padding=0)(image_ops.reflection_pad1(x))
+        return conv(1, 3, "conv", padding=0, inits=self.inits)(image_ops.reflection_pad1(x))

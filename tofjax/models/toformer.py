@@ -16,6 +16,7 @@ import numpy as np
 from tofjax.errors import ConfigError
 from tofjax.models.decoder import Decoder
 from tofjax.models.encoder import Encoder
+from tofjax.models.initializers import SCHEMES, inits_for
 from tofjax.models.layers import COMPUTE_DTYPES, REMAT_MODES, compute_dtype, remat_mode
 from tofjax.models.spn import DySPN
 
@@ -34,10 +35,14 @@ def model_config() -> ml_collections.ConfigDict:
     # "jpp": scatter-sum, channel softmax, two DCNv4 layers (dense-to-dense), 1x1 projections;
     # "sparse_to_dense": each point's projected descriptor written into its cell, nothing else.
     cfg.branch3d_interaction = "jpp"
-    # Initial DCNv4 modulation. The reference initialises it to 0, which leaves the 3D branch
-    # without gradient when training from scratch (see branch3d.DCNv4); 1/9 starts as a 3x3
-    # mean. Irrelevant for converted weights.
-    cfg.dcn_modulation_init = 1.0 / 9.0
+    # Where the variables start (models.initializers.SCHEMES): "reference" draws every tensor
+    # as the torch reference does; "flax" is tofjax's earlier scheme (flax defaults), which
+    # trained every number committed before this field. Irrelevant for converted weights.
+    cfg.init = "reference"
+    # The DCNv4 modulation bias at init. The reference's is 0 (its offset_mask weights are
+    # random, so the modulation starts small, not zero); the "flax" scheme used 1/9 with a zero
+    # offset_mask kernel (with 0 there, no gradient reaches the 3D branch).
+    cfg.dcn_modulation_init = 0.0
     # False: no LGFI block in stage 0 (positional encoding, XCA, MLP); that XCA over
     # [X_2d | X_3d] is the paper's MXCA. Stages 1-3 keep theirs.
     cfg.use_stage0_lgfi = True
@@ -108,6 +113,8 @@ def check_switches(cfg) -> None:
     if cfg.get("compute_dtype", "float32") not in COMPUTE_DTYPES:
         raise ConfigError(f"model.compute_dtype={cfg.compute_dtype!r}: use one of "
                           f"{', '.join(map(repr, COMPUTE_DTYPES))}")
+    if cfg.get("init", "reference") not in SCHEMES:
+        raise ConfigError(f"model.init={cfg.init!r}: use one of {', '.join(map(repr, SCHEMES))}")
     if cfg.branch3d_interaction not in BRANCH3D_INTERACTIONS:
         raise ConfigError(f"model.branch3d_interaction={cfg.branch3d_interaction!r}: use one of "
                          f"{', '.join(map(repr, BRANCH3D_INTERACTIONS))}")
@@ -170,7 +177,7 @@ class ToFormer(nn.Module):
         sparse = jnp.clip(batch["sparse_depth"], 0.0, cfg.max_depth)
         enc = Encoder(cfg, name="encoder")(rgb, sparse, batch.get("points"),
                                            batch.get("point_mask"), train, knn_override)
-        dec = Decoder(remat_mode(cfg), compute_dtype(cfg),
+        dec = Decoder(remat_mode(cfg), compute_dtype(cfg), inits_for(cfg, "decoder"),
                       name="decoder")(enc, train)
         if cfg.use_dyspn:
             pred = DySPN(cfg.spn_iterations, remat_mode(cfg), name="dyspn")(
