@@ -25,7 +25,8 @@ LAYERS = [
     ("tofjax.evaluate",),
     ("tofjax.train",),
     # 6: tools built on training and evaluation
-    ("tofjax.configs", "tofjax.interop", "tofjax.export", "tofjax.mapping", "tofjax.multiseed", "tofjax.sweep", "tofjax.bench", "tofjax.demo"),
+    ("tofjax.configs", "tofjax.interop", "tofjax.export", "tofjax.mapping", "tofjax.multiseed", "tofjax.sweep", "tofjax.studies",
+     "tofjax.bench", "tofjax.demo"),
     # 7: the command line
     ("tofjax.commands", "tofjax.cli", "tofjax.__main__"),
 ]

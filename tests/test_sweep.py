@@ -157,3 +157,25 @@ def test_slam_protocols_are_compared_seed_by_seed_on_the_same_checkpoints():
     assert "| no backend optimisation | no_ba | 2583.3 ± 464.6 | +200.0, +100.0, -50.0 |" in md
     assert "| ORB-SLAM3 | tof_visual | 2500.0 ± 500.0 | - |" in md
     assert "| - | slam0 | 2350.0 ± 353.6 | ? |" in md
+
+
+def test_the_committed_study_rescores_from_its_cells():
+    """The paired statistics recomputed from the committed study's cells (no retraining): the
+    numbers an independent read found (issue 21)."""
+    from tofjax import sweep
+
+    with open(os.path.join(REPO, "experiments", "results", "ablation_synthetic_cpu.json")) as f:
+        summary = sweep.rescore(json.load(f))
+    claims = {c["claim"].split(" (")[0]: c for c in summary["claims"]}
+    jpp = claims["JPP helps"]
+    assert jpp["mean"] * 1000 == pytest.approx(-134.1, abs=0.1) and jpp["p_t"] == pytest.approx(0.0141, abs=1e-4)
+    assert jpp["p_sign_flip"] == 0.25 and jpp["verdict"].startswith("not distinguishable with 3 seeds")
+    by_row = {e["row"]: e for e in summary["rows"]}
+    e_vs_a = by_row["E"]["diff_to_reference"]["tof_visual"]["rmse"]
+    assert e_vs_a["mean"] * 1000 == pytest.approx(139.9, abs=0.1) and e_vs_a["p_t"] == pytest.approx(0.21, abs=0.005)
+    assert e_vs_a["p_holm"] == 1.0
+    # Nothing of the ablation survives Holm with 3 seeds; the fills do.
+    assert [c["claim"] for c in summary["claims"] if "family-wise" in c["verdict"]] == [
+        "F beats idw fill", "F beats nearest fill"]
+    md = sweep.markdown(summary)
+    assert "| JPP helps (F better than F_sparse_to_dense) | yes | -134.1 [" in md

@@ -370,17 +370,80 @@ def summarize(config, workdir: str, rows: list[str], seeds: list[int], results: 
                     baselines.setdefault(p, {})[method] = {m: scores[m] for m, _, _ in TABLE_METRICS}
         out_rows.append(entry)
     by_row = {e["row"]: e for e in out_rows}
-    for e in out_rows:
-        for p, stats in e["protocols"].items():
-            base = by_row[ref]["protocols"].get(p)
-            e.setdefault("diff_to_reference", {})[p] = {m: _difference(stats[m], base[m]) if base else None
-                                                        for m, _, _ in TABLE_METRICS}
     slam = {row: by_row[row]["protocols"] for row in parse_list(config.slam_rows, "slam_rows") if row in by_row}
     slam_paired = {row: paired_differences(stats, SLAM_REFERENCE, len(seeds)) for row, stats in slam.items()}
-    return {"name": config.name, "reference_row": ref, "rows": out_rows, "baselines": baselines,
-            "slam": slam, "slam_paired": slam_paired, "paper_slam": paper.get("slam", {}), "seeds": seeds,
-            "sweep_config": json.loads(config.to_json_best_effort()),
-            "cells": [results[(r, s)] for r in sorted(rows, key=order.index) for s in seeds]}
+    summary = {"name": config.name, "reference_row": ref, "rows": out_rows, "baselines": baselines,
+               "slam": slam, "slam_paired": slam_paired, "paper_slam": paper.get("slam", {}), "seeds": seeds,
+               "sweep_config": json.loads(config.to_json_best_effort()),
+               "cells": [results[(r, s)] for r in sorted(rows, key=order.index) for s in seeds]}
+    return rescore(summary)
+
+
+# -- paired statistics (tofjax.studies.paired): differences to the reference row, the claims --
+
+def cell_values(summary: dict, row: str, protocol: str, metric: str, method: str = "model") -> dict[int, float]:
+    """{seed: score} of a row's cells (finite scores only), from summary["cells"]."""
+    out = {}
+    for c in summary["cells"]:
+        if c["row"] != row:
+            continue
+        v = c["results"].get(protocol, {}).get(method, {}).get(metric)
+        if v is not None and math.isfinite(v):
+            out[int(c["seed"])] = float(v)
+    return out
+
+
+def _pairs(a: dict[int, float], b: dict[int, float]) -> tuple[list[float], list[float], list[int]]:
+    """The scores of the seeds both rows have, in seed order: a seed gives every row the same
+    data order, so its two cells form a pair."""
+    common = sorted(set(a) & set(b))
+    return [a[s] for s in common], [b[s] for s in common], common
+
+
+def _paper_direction(summary: dict, row: str, ref: str, metric: str) -> str | None:
+    """"lower" / "higher": the sign of row - ref in the paper's ablation table (RMSE and REL)."""
+    key = {"rmse": "rmse_mm", "rel": "rel"}.get(metric)
+    by_row = {e["row"]: (e.get("paper") or {}) for e in summary["rows"]}
+    x, y = by_row.get(row, {}).get(key), by_row.get(ref, {}).get(key)
+    if key is None or x is None or y is None or x == y:
+        return None
+    return "lower" if x < y else "higher"
+
+
+def _comparison_record(c: dict) -> dict:
+    st = c["stats"]
+    return {"mean": st["mean"], "n": st["n"], "seeds": c["seeds"], "differences": st["differences"],
+            "std": st["std"], "ci95": st["ci95"], "p_t": st["p_t"], "p_sign_flip": st["p_sign_flip"],
+            "p_holm": c["p_holm"], "expected": c.get("expected"), "verdict": c["verdict"],
+            "detectable": st["detectable"], "seeds_needed": st["seeds_needed"]}
+
+
+def rescore(summary: dict) -> dict:
+    """summary with diff_to_reference (every row's paired difference to the reference row, per
+    protocol and metric; Holm over each protocol's table) and claims (the paper's, Holm over
+    the claims) computed from its cells. Needs only summary["cells"], "rows" and "baselines":
+    a results.json of an earlier tofjax re-scores without retraining."""
+    from tofjax.studies import paired as paired_stats
+
+    ref = summary["reference_row"]
+    for p in {p for e in summary["rows"] for p in e["protocols"]}:
+        family = []
+        for e in summary["rows"]:
+            if e["row"] == ref or p not in e["protocols"]:
+                continue
+            for m, _, _ in TABLE_METRICS:
+                a, b, seeds = _pairs(cell_values(summary, e["row"], p, m), cell_values(summary, ref, p, m))
+                family.append({"row": e["row"], "metric": m, "a": a, "b": b, "seeds": seeds,
+                               "expected": _paper_direction(summary, e["row"], ref, m)})
+        done = paired_stats.compare_family(family)
+        for e in summary["rows"]:
+            if p in e["protocols"]:
+                e.setdefault("diff_to_reference", {})[p] = {m: None for m, _, _ in TABLE_METRICS}
+        by_row = {e["row"]: e for e in summary["rows"]}
+        for c in done:
+            by_row[c["row"]]["diff_to_reference"][p][c["metric"]] = _comparison_record(c)
+    summary["claims"] = paper_checks(summary)
+    return summary
 
 
 # The SLAM table's protocols are scored on the same checkpoints as this one (the paper's ORB-SLAM3).
@@ -401,14 +464,6 @@ def paired_differences(protocols: dict, reference: str, num_seeds: int, metric: 
             if p != reference and len(stats[metric]["values"]) == num_seeds}
 
 
-def _difference(a: dict, b: dict) -> dict | None:
-    """a - b of two rows' seed means; exceeds_spread: |a - b| > std_a + std_b (both over seeds)."""
-    if a["mean"] is None or b["mean"] is None:
-        return None
-    d = a["mean"] - b["mean"]
-    return {"mean": d, "exceeds_spread": bool(abs(d) > (a["std"] or 0.0) + (b["std"] or 0.0))}
-
-
 # -- the paper's claims, checked on the table --
 
 # (claim, better row, worse row): "better" has the lower mean RMSE. From the paper's ablation text.
@@ -423,35 +478,56 @@ PAPER_PAIRS = (
 )
 
 
-def paper_checks(summary: dict, protocol: str = "tof_visual") -> list[dict]:
-    """The paper's ordering claims on `protocol`'s RMSE: [{"claim", "holds", "exceeds_spread",
-    "detail"}] for the claims whose rows were run. exceeds_spread: as in _difference."""
-    rmse = {e["row"]: e["protocols"][protocol]["rmse"] for e in summary["rows"] if protocol in e["protocols"]}
+def paper_checks(summary: dict, protocol: str = "tof_visual", metric: str = "rmse") -> list[dict]:
+    """The paper's claims on `protocol`'s RMSE, each a paired comparison over seeds (Holm over
+    all of them): [{"claim", "holds" (on the means, in the claim's direction), "mean", "ci95",
+    "p_t", "p_sign_flip", "p_holm", "verdict", "detectable", "seeds_needed", "detail"}] for the
+    claims whose rows were run.
+
+    "F has the lowest RMSE" is tested as F against the best other row; "SPN helps more with MXCA
+    and 3D" as the per-seed (C - F) - (A - B); "F beats a fill" as F against the fill's score on
+    the same inputs."""
+    from tofjax.studies import paired as paired_stats
+
+    values = {e["row"]: cell_values(summary, e["row"], protocol, metric)
+              for e in summary["rows"] if protocol in e["protocols"]}
+    values = {r: v for r, v in values.items() if v}
+    if not values:
+        return []
+    means = {r: float(np.mean(list(v.values()))) for r, v in values.items()}
+    family = []
+
+    def claim(text, a_vals, b_vals, expected, detail_rows, expected_by="the paper's"):
+        a, b, seeds = _pairs(a_vals, b_vals)
+        family.append({"claim": text, "a": a, "b": b, "seeds": seeds, "expected": expected,
+                       "expected_by": expected_by, "rows": detail_rows})
+
+    if "F" in values and len(values) > 1:
+        best_other = min((r for r in values if r != "F"), key=means.get)
+        claim(f"F has the lowest RMSE of all rows (F against the best other row, {best_other})",
+              values["F"], values[best_other], "lower", ("F", best_other))
+    for text, better, worse in PAPER_PAIRS:
+        if better in values and worse in values:
+            claim(text, values[better], values[worse], "lower", (better, worse))
+    if all(r in values for r in "ABCF"):
+        seeds = sorted(set.intersection(*(set(values[r]) for r in "ABCF")))
+        gain_full = {s: values["C"][s] - values["F"][s] for s in seeds}
+        gain_plain = {s: values["A"][s] - values["B"][s] for s in seeds}
+        claim("SPN helps more with MXCA and 3D (C - F larger than A - B)", gain_full, gain_plain,
+              "higher", ("C - F", "A - B"))
+    if "F" in values:
+        for method in sorted(summary["baselines"].get(protocol, {})):
+            fill = cell_values(summary, "F", protocol, metric, method)
+            claim(f"F beats {method} fill", values["F"], fill, "lower", ("F", f"{method} fill"),
+                  expected_by="the study's criterion")
     out = []
-    if not rmse:
-        return out
-    best = min(rmse, key=lambda r: rmse[r]["mean"])
-    if "F" in rmse:
-        out.append({"claim": "F has the lowest RMSE of all rows", "holds": best == "F", "exceeds_spread": None,
-                    "detail": f"lowest: {best} ({rmse[best]['mean'] * 1000:.1f} mm)"})
-    for claim, better, worse in PAPER_PAIRS:
-        if better in rmse and worse in rmse:
-            d = _difference(rmse[better], rmse[worse])
-            out.append({"claim": claim, "holds": d["mean"] < 0, "exceeds_spread": d["exceeds_spread"],
-                        "detail": f"{better} - {worse} = {d['mean'] * 1000:+.1f} mm"})
-    if all(r in rmse for r in "ABCF"):
-        gain_plain = rmse["A"]["mean"] - rmse["B"]["mean"]
-        gain_full = rmse["C"]["mean"] - rmse["F"]["mean"]
-        out.append({"claim": "SPN helps more with MXCA and 3D (C - F larger than A - B)",
-                    "holds": gain_full > gain_plain, "exceeds_spread": None,
-                    "detail": f"C - F = {gain_full * 1000:+.1f} mm, A - B = {gain_plain * 1000:+.1f} mm"})
-    for method, scores in sorted(summary["baselines"].get(protocol, {}).items()):
-        for row in ("F",) if "F" in rmse else ():
-            d = rmse[row]["mean"] - scores["rmse"]
-            out.append({"claim": f"{row} beats {method} fill", "holds": d < 0,
-                        "exceeds_spread": None if rmse[row]["std"] is None else bool(abs(d) > rmse[row]["std"]),
-                        "detail": f"{row} - {method} = {d * 1000:+.1f} mm (seed std "
-                                  f"{(rmse[row]['std'] or 0.0) * 1000:.1f})"})
+    for c in paired_stats.compare_family(family):
+        rec = _comparison_record(c)
+        holds = rec["mean"] is not None and ((rec["mean"] < 0) == (c["expected"] == "lower")) and rec["mean"] != 0
+        a_name, b_name = (f"({r})" if " " in r and " fill" not in r else r for r in c["rows"])
+        out.append({"claim": c["claim"], "holds": holds, **rec,
+                    "detail": f"{a_name} - {b_name} = {rec['mean'] * 1000:+.1f} mm" if rec["mean"] is not None
+                    else "no common seeds"})
     return out
 
 
@@ -507,9 +583,33 @@ def _fmt(stats: dict | None, factor: float, digits: int) -> str:
 
 
 def _fmt_diff(diff: dict | None, factor: float, digits: int) -> str:
-    if not diff:
+    """Mean paired difference and its 95 % CI, e.g. "-134.2 [-210.5, -57.9]"."""
+    if not diff or diff["mean"] is None:
         return "-"
-    return f"{diff['mean'] * factor:+.{digits}f}{' *' if diff['exceeds_spread'] else ''}"
+    text = f"{diff['mean'] * factor:+.{digits}f}"
+    if diff.get("ci95"):
+        lo, hi = diff["ci95"]
+        text += f" [{lo * factor:+.{digits}f}, {hi * factor:+.{digits}f}]"
+    return text
+
+
+def _fmt_p(p: float | None) -> str:
+    return "-" if p is None else f"{p:.3g}"
+
+
+def _fmt_amount(x: float | None, factor: float, digits: int) -> str:
+    return "-" if x is None else f"{x * factor:.{digits}f}"
+
+
+def _comparison_cells(c: dict, factor: float, digits: int) -> str:
+    """The columns every paired comparison shows (markdown), after its label."""
+    return (f"{_fmt_diff(c, factor, digits)} | {_fmt_p(c['p_t'])} | {_fmt_p(c['p_sign_flip'])} | "
+            f"{_fmt_p(c['p_holm'])} | {c['verdict']} | {_fmt_amount(c['detectable'], factor, digits)} | "
+            f"{c['seeds_needed'] if c['seeds_needed'] is not None else '-'}")
+
+
+COMPARISON_HEADER = ("mean difference [95 % CI] | p, paired t | p, sign flip (exact) | p, Holm | verdict | "
+                     "smallest detectable | seeds to detect it")
 
 
 def _fmt_per_seed(paired: dict, protocol: str) -> str:
@@ -558,20 +658,41 @@ def markdown(summary: dict) -> str:
             lines.append(f"| {method} fill | | | | {scores['rmse'] * 1000:.1f} | | {scores['mae'] * 1000:.1f} | "
                          f"{scores['rel']:.4f} | | | | | | |")
         lines.append("")
-    lines += [f"Mean ± standard deviation over the {n} seeds {summary['seeds']}. Δ: row mean minus row "
-              f"{ref}'s mean; `*` marks a difference larger than the sum of the two rows' seed standard "
-              "deviations (a crude test: anything without `*` is within the spread over seeds). "
+        lines += [f"Differences to row {ref}, paired by seed (protocol `{p}`; Holm over the "
+                  f"{sum(1 for e in summary['rows'] for m, _, _ in TABLE_METRICS if (e.get('diff_to_reference', {}).get(p) or {}).get(m))}"
+                  " comparisons of this table; RMSE and MAE in mm):", "",
+                  f"| row | metric | {COMPARISON_HEADER} |", "|---|---|---:|---:|---:|---:|---|---:|---:|"]
+        for e in summary["rows"]:
+            for m, _, factor in TABLE_METRICS:
+                c = (e.get("diff_to_reference", {}).get(p) or {}).get(m)
+                if c:
+                    lines.append(f"| {e['row']} | {m.upper()} | {_comparison_cells(c, factor, DIGITS[m])} |")
+        lines.append("")
+    lines += [f"Mean ± standard deviation over the {n} seeds {summary['seeds']}. Δ: the mean over seeds "
+              f"of the row's score minus row {ref}'s under the same seed (a seed gives every row the "
+              "same data order, so the cells are paired), with its 95 % confidence interval (t, n - 1 "
+              "degrees of freedom). p: paired t-test, exact sign-flip permutation test (2^n sign "
+              "patterns; with 3 seeds its smallest value is 0.25), and the paired t p adjusted by "
+              "Holm's method over the table's comparisons. The verdict follows from the Holm p at "
+              "5 % family-wise and, where the paper's table gives the direction (RMSE, REL), says "
+              "whether the data go with it or against it. Smallest detectable: the true difference a "
+              "paired t-test on these seeds finds with 80 % power at 5 % (two-sided, one comparison), "
+              "at the observed paired spread; seeds to detect it: how many seeds that test would need "
+              "for the observed mean difference. "
               "GFLOPs in the paper's convention at 640x480 with 2000 points (tofjax.flops), whatever "
               "size was trained. Train s / seed: wall time of training; with seeds side by side the "
               "group's time divided by its seeds. Paper: PAPER_TABLES.md (LASER-ToF, 640x480, "
               "ToF&Visual input), not comparable in absolute value with a synthetic run.", ""]
-    checks = paper_checks(summary)
+    checks = summary.get("claims")
+    if checks is None:
+        checks = paper_checks(summary)
     if checks:
-        lines += ["## The paper's claims on this table (protocol `tof_visual`, RMSE)", "",
-                  "| claim | holds here | beyond the seed spread | |", "|---|---|---|---|"]
+        lines += ["## The paper's claims on this table (protocol `tof_visual`, RMSE in mm)", "",
+                  f"Each claim is a paired comparison over seeds; Holm over the {len(checks)} claims.", "",
+                  f"| claim | holds on the means | {COMPARISON_HEADER} |",
+                  "|---|---|---:|---:|---:|---:|---|---:|---:|"]
         for c in checks:
-            spread = "-" if c["exceeds_spread"] is None else ("yes" if c["exceeds_spread"] else "no")
-            lines.append(f"| {c['claim']} | {'yes' if c['holds'] else 'no'} | {spread} | {c['detail']} |")
+            lines.append(f"| {c['claim']} | {'yes' if c['holds'] else 'no'} | {_comparison_cells(c, 1000, 1)} |")
         lines.append("")
     for row, stats in summary["slam"].items():
         paired = summary.get("slam_paired", {}).get(row, {})
@@ -607,7 +728,8 @@ def write_csv(path: str, summary: dict) -> None:
     ref = summary["reference_row"]
     header = ["row", "protocol", "use_dyspn", "use_stage0_lgfi", "use_branch3d", "branch3d_interaction", "seeds"]
     for m, _, _ in TABLE_METRICS:
-        header += [f"{m}_mean", f"{m}_std", f"{m}_diff_to_{ref}", f"{m}_diff_exceeds_spread"]
+        header += [f"{m}_mean", f"{m}_std", f"{m}_diff_to_{ref}", f"{m}_diff_ci95_low", f"{m}_diff_ci95_high",
+                   f"{m}_diff_p_t", f"{m}_diff_p_sign_flip", f"{m}_diff_p_holm", f"{m}_diff_verdict"]
     header += ["parameters", "gflops_640x480", "train_seconds_mean", "paper_rmse_mm", "paper_rel"]
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
@@ -620,8 +742,11 @@ def write_csv(path: str, summary: dict) -> None:
                        sw["branch3d_interaction"], st["rmse"]["n"]]
                 for m, _, factor in TABLE_METRICS:
                     d = diff.get(m)
+                    ci = (d or {}).get("ci95") or (None, None)
                     out += [_scaled(st[m]["mean"], factor), _scaled(st[m]["std"], factor),
-                            _scaled(d["mean"], factor) if d else "", d["exceeds_spread"] if d else ""]
+                            _scaled(d["mean"], factor) if d else "", _scaled(ci[0], factor), _scaled(ci[1], factor)]
+                    out += [("" if d is None or d[f] is None else d[f]) for f in ("p_t", "p_sign_flip", "p_holm")]
+                    out += [d["verdict"] if d else ""]
                 pap = e.get("paper") or {}
                 out += [e["parameters"], round(e["gflops_paper_convention"], 3),
                         _scaled(e["train_seconds"]["mean"], 1.0), pap.get("rmse_mm", ""), pap.get("rel") or ""]
