@@ -52,6 +52,9 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
     for seed in (0, 1):  # each cell is an ordinary run folder, trained to the end
         cell = workdir / "A" / f"seed_{seed}"
         assert (cell / "checkpoints" / "2").is_dir() and (cell / "cell.json").exists()
+        prov = json.loads((cell / "cell.json").read_text())["provenance"]
+        assert len(prov["train"]) == 1 and prov["train"][0]["libraries"]["jax"] and prov["evaluate"]["git"]
+    assert results["provenance"]["xla_flags"]  # the CLI's XLA:CPU defaults are in force
     md = (workdir / "results.md").read_text()
     assert "| A |" in md and "| B |" in md and "nearest fill" in md and "957.15" in md
     assert "SPN helps in the base model (B better than A)" in md

@@ -176,9 +176,14 @@ def train_cell(config, workdir: str, progress: bool) -> float:
 
 
 def _add_train_time(workdir: str, seconds: float, how: str, group: list | None = None) -> None:
+    """Accumulate a training call's wall time, and record where it ran (one provenance record per
+    call: a cell resumed elsewhere lists both)."""
+    from tofjax.studies.provenance import provenance
+
     path = os.path.join(workdir, TRAIN_TIME_FILE)
     old = _read_json(path, {"seconds": 0.0})
-    _write_json(path, {"seconds": float(old["seconds"]) + float(seconds), "how": how, "group": group})
+    _write_json(path, {"seconds": float(old["seconds"]) + float(seconds), "how": how, "group": group,
+                       "provenance": list(old.get("provenance", [])) + [{**provenance(), "seconds": float(seconds)}]})
 
 
 def evaluate_cell(workdir: str, config, protocols, sweep_config) -> dict:
@@ -220,6 +225,8 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[
     content. say: where the progress lines go (default: stdout); command: recorded in the results;
     prepare_data(config): called once the sweep config is known to be valid, before its inputs
     are checked (the CLI writes a missing dataset there)."""
+    from tofjax.studies.provenance import provenance
+
     say = say or (lambda line: print(line, flush=True))
     rows, seeds = row_names(config), seed_list(config)
     k = int(config.seeds_in_parallel)
@@ -277,7 +284,9 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[
             cell_result = {"row": row, "seed": s, "workdir": os.path.abspath(wd), "step": trained_step(wd),
                            "config": json.loads(cfg.to_json_best_effort()), "results": scores,
                            "train_seconds": timing.get("seconds"), "trained": timing.get("how"),
-                           "group": timing.get("group"), "eval_seconds": evaluated}
+                           "group": timing.get("group"), "eval_seconds": evaluated,
+                           "seconds": {"train": timing.get("seconds"), "evaluate": evaluated},
+                           "provenance": {"train": timing.get("provenance", []), "evaluate": provenance()}}
             _write_json(os.path.join(wd, CELL_FILE), cell_result)
             results[cell] = cell_result
             side = s in untrained and timing.get("how") == "side by side"
@@ -289,6 +298,7 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[
             line(cell, f"{what}, evaluated {evaluated:.0f} s")
     summary = summarize(config, workdir, rows, seeds, results)
     summary["command"] = command
+    summary["provenance"] = provenance()
     write_results(workdir, summary)
     say(f"tofjax sweep: {n} cells; results in {os.path.join(workdir, 'results.md')} "
         f"(+ .json, .csv, .png); {_hms(time.perf_counter() - t0)} this run")
@@ -634,7 +644,7 @@ def markdown(summary: dict) -> str:
     ref = summary["reference_row"]
     n = len(summary["seeds"])
     lines = [f"# Sweep `{summary['name']}`: {len(summary['rows'])} rows x {n} seeds", "",
-             f"Command: `{summary.get('command') or '(not recorded)'}`", ""]
+             f"Command: `{summary.get('command') or '(not recorded)'}`", "", provenance_line(summary), ""]
     protocols = []
     for e in summary["rows"]:
         protocols += [p for p in e["protocols"] if p not in protocols]
@@ -722,6 +732,38 @@ def markdown(summary: dict) -> str:
                   "sign shared by every seed is an effect of the input points, even where the seed "
                   "spread of the RMSE is larger.", ""]
     return "\n".join(lines)
+
+
+def provenance_line(summary: dict) -> str:
+    """Where the cells ran, in one paragraph: commits (dirty or not), libraries, XLA flags,
+    devices, processes, CPUs, each with how many training and evaluation calls had it."""
+    records = []
+    for c in summary.get("cells", []):
+        prov = c.get("provenance") or {}
+        records += list(prov.get("train") or []) + ([prov["evaluate"]] if prov.get("evaluate") else [])
+    if not records:
+        return "Provenance: not recorded (cells written before tofjax recorded it)."
+
+    def count(describe) -> str:
+        seen: dict = {}
+        for r in records:
+            seen[describe(r)] = seen.get(describe(r), 0) + 1
+        return "; ".join(f"{k} ({v})" for k, v in sorted(seen.items(), key=lambda kv: -kv[1]))
+
+    def commit(r):
+        git = r.get("git") or {}
+        return (git.get("commit") or "no git")[:10] + (" dirty" if git.get("dirty") else "")
+
+    def libraries(r):
+        return ", ".join(f"{k} {r['libraries'].get(k)}" for k in ("jax", "flax", "optax"))
+
+    def devices(r):
+        return f"{r['device_count']} x {r['device_kind']}"
+
+    return (f"Provenance ({len(records)} training and evaluation calls over {len(summary.get('cells', []))} "
+            f"cells): commits {count(commit)}; {count(libraries)}; XLA_FLAGS {count(lambda r: repr(r['xla_flags']))}; "
+            f"devices {count(devices)}; processes {count(lambda r: r['process_count'])}; "
+            f"CPU {count(lambda r: r['cpu'])}.")
 
 
 def write_csv(path: str, summary: dict) -> None:

@@ -1,0 +1,31 @@
+"""tofjax.studies.provenance: what a sweep cell records about where it ran."""
+
+import jax
+
+from tofjax import sweep
+from tofjax.studies.provenance import git_state, provenance
+
+
+def test_provenance_names_code_libraries_flags_and_machine(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+    p = provenance()
+    assert p["libraries"]["jax"] == jax.__version__ and p["libraries"]["flax"]
+    assert p["xla_flags"] == "--xla_cpu_use_fusion_emitters=false"
+    assert p["device_count"] == jax.device_count() and p["process_count"] == 1 and p["cpu"]
+    state = git_state()  # the tests run from a checkout
+    assert len(state["commit"]) == 40 and isinstance(state["dirty"], bool)
+    assert git_state("/") == {"commit": None, "dirty": None}
+
+
+def test_provenance_line_counts_commits_and_flags():
+    def record(commit, dirty, flags):
+        return {"git": {"commit": commit, "dirty": dirty}, "libraries": {"jax": "0.10.2", "flax": "0.12.8",
+                "optax": "0.2.9"}, "xla_flags": flags, "device_kind": "cpu", "device_count": 1,
+                "process_count": 1, "cpu": "x86"}
+
+    cells = [{"provenance": {"train": [record("a" * 40, False, "")], "evaluate": record("a" * 40, False, "")}},
+             {"provenance": {"train": [record("b" * 40, True, "-x")], "evaluate": record("a" * 40, False, "")}}]
+    line = sweep.provenance_line({"cells": cells})
+    assert "commits aaaaaaaaaa (3); bbbbbbbbbb dirty (1)" in line
+    assert "XLA_FLAGS '' (3); '-x' (1)" in line and "over 2 cells" in line
+    assert sweep.provenance_line({"cells": [{"results": {}}]}).startswith("Provenance: not recorded")
