@@ -182,3 +182,33 @@ def test_the_committed_study_rescores_from_its_cells():
         "F beats idw fill", "F beats nearest fill"]
     md = sweep.markdown(summary)
     assert "| JPP helps (F better than F_sparse_to_dense) | yes | -134.1 [" in md
+
+
+def test_external_rows_are_read_from_json_or_csv_and_paired_by_seed(tmp_path):
+    from tofjax import sweep
+    from tofjax.errors import ConfigError
+
+    shipped = sweep.load_external_row(sweep.resolve_external("ablation_torch_reference_F.json"))
+    assert shipped["paired_with"] == "F" and shipped["scores"]["tof_visual"]["1"]["rmse"] == 2.9451
+    csv_file = tmp_path / "theirs.csv"
+    csv_file.write_text("name,paired_with,protocol,seed,rmse,mae,rel\n"
+                        "theirs,F,tof_visual,0,2.1,1.1,0.11\ntheirs,F,tof_visual,1,2.2,1.2,0.12\n"
+                        "theirs,F,tof_visual,2,2.3,1.3,0.13\n")
+    theirs = sweep.load_external_row(str(csv_file))
+    assert theirs["scores"]["tof_visual"]["2"] == {"rmse": 2.3, "mae": 1.3, "rel": 0.13}
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"name": "x", "scores": {}}')
+    with pytest.raises(ConfigError, match=r"bad.json: not an external result file \(KeyError"):
+        sweep.load_external_row(str(bad))
+    with pytest.raises(ConfigError, match="no such file"):
+        sweep.load_external_row(str(tmp_path / "none.json"))
+
+    # tofjax's F: 2.0, 2.05, 2.1 (seed 3 has no external score, so it is not paired)
+    cells = [{"row": "F", "seed": s, "results": {"tof_visual": {"model": {"rmse": v, "mae": 1.0, "rel": 0.1}}}}
+             for s, v in zip((0, 1, 2, 3), (2.0, 2.05, 2.1, 9.0))]
+    summary = {"reference_row": "F", "rows": [{"row": "F", "protocols": {"tof_visual": {}}}], "baselines": {},
+               "cells": cells, "external_rows": [theirs]}
+    summary = sweep.rescore(summary)
+    c = theirs["comparison"]["tof_visual"]["rmse"]
+    assert c["seeds"] == [0, 1, 2] and c["differences"] == pytest.approx([0.1, 0.15, 0.2])
+    assert c["p_holm"] == pytest.approx(min(1.0, 3 * c["p_t"]))

@@ -234,6 +234,7 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[
         raise ConfigError(f"config.seeds_in_parallel={k}: must be >= 1")
     for r in rows:
         protocols_of(config, r)  # unknown protocols: an error before anything is written
+    external_rows(config)  # and unreadable external result files
     if prepare_data is not None:
         prepare_data(config)
     check_inputs(config, rows)
@@ -385,8 +386,88 @@ def summarize(config, workdir: str, rows: list[str], seeds: list[int], results: 
     summary = {"name": config.name, "reference_row": ref, "rows": out_rows, "baselines": baselines,
                "slam": slam, "slam_paired": slam_paired, "paper_slam": paper.get("slam", {}), "seeds": seeds,
                "sweep_config": json.loads(config.to_json_best_effort()),
-               "cells": [results[(r, s)] for r in sorted(rows, key=order.index) for s in seeds]}
+               "cells": [results[(r, s)] for r in sorted(rows, key=order.index) for s in seeds],
+               "external_rows": external_rows(config)}
     return rescore(summary)
+
+
+# -- rows from elsewhere (e.g. the torch reference's own runs on the same batches) --
+
+EXTERNAL_METRICS = tuple(m for m, _, _ in TABLE_METRICS)
+EXTERNAL_FORMAT = """An external result file gives per-seed scores of a row trained elsewhere, to be paired by
+seed with one of the sweep's rows (same seed = same batches). JSON:
+  {"name": "torch reference, same batches", "paired_with": "F", "source": "where it comes from",
+   "scores": {"<protocol>": {"<seed>": {"rmse": metres, "mae": metres, "rel": fraction}, ...}}}
+or CSV with the header name,paired_with,protocol,seed,rmse,mae,rel (one line per protocol and
+seed; name and paired_with the same on every line)."""
+
+
+def resolve_external(path: str) -> str:
+    """A config's external_rows entry: absolute, relative to the working directory, or the name
+    of a file shipped beside the packaged sweep configs (tofjax/configs/sweeps/)."""
+    if os.path.isabs(path) or os.path.exists(path):
+        return path
+    from tofjax.configs import CONFIG_DIR
+
+    shipped = os.path.join(CONFIG_DIR, "sweeps", path)
+    return shipped if os.path.exists(shipped) else path
+
+
+def load_external_row(path: str) -> dict:
+    """{"name", "paired_with", "source", "file", "scores": {protocol: {seed: {metric: value}}}}
+    of an external result file (EXTERNAL_FORMAT); one-line ConfigError naming the file otherwise."""
+    if not os.path.isfile(path):
+        raise ConfigError(f"config.external_rows: {path}: no such file")
+    try:
+        if path.endswith(".csv"):
+            with open(path, newline="", encoding="utf-8") as f:
+                lines = list(csv.DictReader(f))
+            if not lines:
+                raise ValueError("no lines")
+            names = {(r["name"], r["paired_with"]) for r in lines}
+            if len(names) != 1:
+                raise ValueError(f"name / paired_with differ between lines: {sorted(names)}")
+            (name, paired_with), = names
+            scores: dict = {}
+            for r in lines:
+                scores.setdefault(r["protocol"], {})[str(int(r["seed"]))] = {m: float(r[m]) for m in EXTERNAL_METRICS}
+            raw = {"name": name, "paired_with": paired_with, "source": "", "scores": scores}
+        else:
+            with open(path, encoding="utf-8") as f:
+                raw = json.load(f)
+        out = {"name": str(raw["name"]), "paired_with": str(raw["paired_with"]), "source": str(raw.get("source", "")),
+               "file": os.path.basename(path), "scores": {}}
+        for protocol, by_seed in raw["scores"].items():
+            out["scores"][protocol] = {str(int(seed)): {m: float(v[m]) for m in EXTERNAL_METRICS}
+                                       for seed, v in by_seed.items()}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"config.external_rows: {path}: not an external result file ({type(exc).__name__}: "
+                          f"{exc}); see tofjax.sweep.EXTERNAL_FORMAT") from None
+    return out
+
+
+def external_rows(config) -> list[dict]:
+    """The loaded external result files of config.external_rows (a comma list; "" for none)."""
+    return [load_external_row(resolve_external(p)) for p in parse_list(config.get("external_rows", ""), "external_rows")]
+
+
+def _rescore_external(summary: dict) -> None:
+    """Each external row against its tofjax row, paired by seed, per protocol and metric (Holm
+    over the external row's comparisons)."""
+    from tofjax.studies import paired as paired_stats
+
+    for ext in summary.get("external_rows") or []:
+        family = []
+        for p, by_seed in ext["scores"].items():
+            for m in EXTERNAL_METRICS:
+                mine = cell_values(summary, ext["paired_with"], p, m)
+                theirs = {int(s): v[m] for s, v in by_seed.items() if math.isfinite(v[m])}
+                if mine:
+                    a, b, seeds = _pairs(theirs, mine)
+                    family.append({"protocol": p, "metric": m, "a": a, "b": b, "seeds": seeds, "expected": None})
+        ext["comparison"] = {}
+        for c in paired_stats.compare_family(family):
+            ext["comparison"].setdefault(c["protocol"], {})[c["metric"]] = _comparison_record(c)
 
 
 # -- paired statistics (tofjax.studies.paired): differences to the reference row, the claims --
@@ -453,6 +534,7 @@ def rescore(summary: dict) -> dict:
         for c in done:
             by_row[c["row"]]["diff_to_reference"][p][c["metric"]] = _comparison_record(c)
     summary["claims"] = paper_checks(summary)
+    _rescore_external(summary)
     return summary
 
 
@@ -693,6 +775,26 @@ def markdown(summary: dict) -> str:
               "size was trained. Train s / seed: wall time of training; with seeds side by side the "
               "group's time divided by its seeds. Paper: PAPER_TABLES.md (LASER-ToF, 640x480, "
               "ToF&Visual input), not comparable in absolute value with a synthetic run.", ""]
+    for ext in summary.get("external_rows") or []:
+        row = ext["paired_with"]
+        if not ext.get("comparison"):  # its row was not run here
+            continue
+        lines += [f"## {ext['name']} beside row {row}, paired by seed", "",
+                  f"From `{ext['file']}`{': ' + ext['source'] if ext.get('source') else ''}. Differences are "
+                  f"theirs minus tofjax's row {row} under the same seed (the same batches); Holm over the "
+                  f"{sum(len(v) for v in ext.get('comparison', {}).values())} comparisons. RMSE and MAE in mm.", "",
+                  f"| protocol | metric | theirs | tofjax {row} | {COMPARISON_HEADER} |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---|---:|---:|"]
+        for p, by_metric in ext.get("comparison", {}).items():
+            for m, _, factor in TABLE_METRICS:
+                c = by_metric.get(m)
+                if c is None:
+                    continue
+                theirs = _stats([ext["scores"][p][str(s)][m] for s in c["seeds"]])
+                mine = _stats([cell_values(summary, row, p, m)[s] for s in c["seeds"]])
+                lines.append(f"| {p} | {m.upper()} | {_fmt(theirs, factor, DIGITS[m])} | {_fmt(mine, factor, DIGITS[m])} | "
+                             f"{_comparison_cells(c, factor, DIGITS[m])} |")
+        lines.append("")
     checks = summary.get("claims")
     if checks is None:
         checks = paper_checks(summary)

@@ -38,6 +38,10 @@ def get_config():
     c.eval_split = "test"
     c.eval_max_batches = -1  # -1: the whole split
     c.paper_tables = ""  # "": ../shared/reference/PAPER_TABLES.md beside the repository
+    # Rows trained elsewhere on the same batches, paired by seed with one of ours (comma list of
+    # files, tofjax.sweep.EXTERNAL_FORMAT; a bare name is looked up beside this config): the torch
+    # reference's own-init runs of row F on this config's batches (its reference_runs README).
+    c.external_rows = "ablation_torch_reference_F.json"
     # `tofjax make-data` arguments (without --out) that write train.data.root when it is missing;
     # "": never write data (a missing root is then an error).
     # 32 short sequences rather than 8 long ones: at the same step budget the networks see 26
