@@ -52,12 +52,15 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
     for seed in (0, 1):  # each cell is an ordinary run folder, trained to the end
         cell = workdir / "A" / f"seed_{seed}"
         assert (cell / "checkpoints" / "2").is_dir() and (cell / "cell.json").exists()
-        prov = json.loads((cell / "cell.json").read_text())["provenance"]
+        record = json.loads((cell / "cell.json").read_text())
+        prov = record["provenance"]
         assert len(prov["train"]) == 1 and prov["train"][0]["libraries"]["jax"] and prov["evaluate"]["git"]
+        assert record["validation_split"] == "val" and record["validation"]["tof_visual"]["model"]["rmse"] > 0
     assert results["provenance"]["xla_flags"]  # the CLI's XLA:CPU defaults are in force
     md = (workdir / "results.md").read_text()
     assert "| A |" in md and "| B |" in md and "nearest fill" in md and "957.15" in md
     assert "SPN helps in the base model (B better than A)" in md
+    assert "## Validation split, protocol `tof_visual`" in md and a["validation"]["tof_visual"]["rmse"]["n"] == 2
     assert (workdir / "results.png").stat().st_size > 0
     assert (workdir / "results.csv").read_text().count("\n") == 3  # header + 2 rows x 1 protocol
 
@@ -129,6 +132,11 @@ def test_a_cell_counts_as_finished_only_under_the_same_config_and_protocols(tmp_
     assert sweep.finished_cell(str(tmp_path), cell, ["tof_visual"]) is None  # nothing there yet
     with open(tmp_path / sweep.CELL_FILE, "w") as f:
         json_.dump({"config": json_.loads(cell.to_json_best_effort()), "results": {"tof_visual": {}}}, f)
+    # scored on test but not on validation (an older tofjax's cell): evaluated again
+    assert sweep.finished_cell(str(tmp_path), cell, ["tof_visual"]) is None
+    with open(tmp_path / sweep.CELL_FILE, "w") as f:
+        json_.dump({"config": json_.loads(cell.to_json_best_effort()), "results": {"tof_visual": {}},
+                    "validation": {"tof_visual": {}}}, f)
     assert sweep.finished_cell(str(tmp_path), cell, ["tof_visual"]) is not None
     assert sweep.finished_cell(str(tmp_path), cell, ["tof_visual", "tof"]) is None  # a protocol more
     other = sweep.cell_config(cfg, "C", 2)

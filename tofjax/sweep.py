@@ -75,6 +75,19 @@ def seed_list(config) -> list[int]:
     return seeds
 
 
+def _split_size(config, split: str) -> int:
+    from tofjax.builders import data_source_kwargs
+    from tofjax.data.pipeline import num_samples
+
+    source = {k: v for k, v in data_source_kwargs(config).items() if k != "max_depth"}
+    return num_samples(config.data.root, split, input_mode=config.data.input_mode, seed=config.seed, **source)
+
+
+def validation_protocols(config) -> list[str]:
+    """The protocols scored on the validation split: config.protocols (every row's)."""
+    return parse_list(config.protocols, "protocols")
+
+
 def protocols_of(config, row: str) -> list[str]:
     """The row's protocols: config.protocols, plus config.slam_protocols for the config.slam_rows."""
     from tofjax.evaluate import PROTOCOLS
@@ -132,7 +145,8 @@ def trained_step(workdir: str) -> int | None:
 
 
 def finished_cell(workdir: str, config, protocols) -> dict | None:
-    """cell.json of a cell finished under this very config with these protocols, else None."""
+    """cell.json of a cell finished under this very config with these protocols (and scored on
+    validation: cells of an older tofjax are re-evaluated, not retrained), else None."""
     from tofjax import checkpointing
 
     path = os.path.join(workdir, CELL_FILE)
@@ -142,7 +156,7 @@ def finished_cell(workdir: str, config, protocols) -> dict | None:
         cell = json.load(f)
     if checkpointing.config_changes(cell.get("config", {}), config, ignore=frozenset()):
         return None
-    if not set(protocols) <= set(cell.get("results", {})):
+    if not set(protocols) <= set(cell.get("results", {})) or "validation" not in cell:
         return None
     return cell
 
@@ -169,9 +183,11 @@ def train_cell(config, workdir: str, progress: bool) -> float:
     from tofjax import train
 
     start = time.perf_counter()
-    train.train_and_evaluate(config, workdir, progress=progress)
-    seconds = time.perf_counter() - start
-    _add_train_time(workdir, seconds, "alone")
+    try:
+        train.train_and_evaluate(config, workdir, progress=progress)
+    finally:  # a stopped cell (SIGTERM) keeps the time it trained
+        seconds = time.perf_counter() - start
+        _add_train_time(workdir, seconds, "alone")
     return seconds
 
 
@@ -186,13 +202,13 @@ def _add_train_time(workdir: str, seconds: float, how: str, group: list | None =
                        "provenance": list(old.get("provenance", [])) + [{**provenance(), "seconds": float(seconds)}]})
 
 
-def evaluate_cell(workdir: str, config, protocols, sweep_config) -> dict:
-    """Scores of the cell's final checkpoint: {protocol: {method: {metric: value}}} (internal
-    units: metres, REL as a fraction)."""
+def evaluate_cell(workdir: str, config, protocols, sweep_config, split: str | None = None) -> dict:
+    """Scores of the cell's final checkpoint on `split` (default sweep_config.eval_split):
+    {protocol: {method: {metric: value}}} (internal units: metres, REL as a fraction)."""
     from tofjax import evaluate
 
     methods = ("model",) + tuple(parse_list(sweep_config.baselines, "baselines"))
-    summary = evaluate.evaluate_workdir(workdir, split=sweep_config.eval_split, protocols=protocols,
+    summary = evaluate.evaluate_workdir(workdir, split=split or sweep_config.eval_split, protocols=protocols,
                                         checkpoint="latest", methods=methods,
                                         max_batches=sweep_config.eval_max_batches, num_panels=0,
                                         progress=False)
@@ -224,7 +240,22 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[
     """Run every cell not finished yet (module doc) and write the results. Returns results.json's
     content. say: where the progress lines go (default: stdout); command: recorded in the results;
     prepare_data(config): called once the sweep config is known to be valid, before its inputs
-    are checked (the CLI writes a missing dataset there)."""
+    are checked (the CLI writes a missing dataset there).
+
+    SIGTERM / SIGINT: a cell in training stops at its next step with a checkpoint (its run's
+    preemption.Stopped ends the sweep); one that arrives between trainings stops the sweep
+    after the cell at hand is evaluated and saved (preemption.Stopped as well). A rerun goes on.
+    """
+    from tofjax import preemption
+
+    with preemption.stop_signals():
+        return _run_sweep(config, workdir, say=say, progress=progress, command=command,
+                          prepare_data=prepare_data)
+
+
+def _run_sweep(config, workdir: str, *, say, progress: bool, command: str, prepare_data) -> dict:
+    from tofjax import preemption
+
     from tofjax.studies.provenance import provenance
 
     say = say or (lambda line: print(line, flush=True))
@@ -278,6 +309,12 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[
             if k == 1 and s in untrained:
                 train_cell(cfg, wd, progress)
             trained = time.perf_counter() - start
+            # Validation first: whatever a study decides is decided on these; test is scored
+            # once per cell and chooses nothing (the final checkpoint, no selection).
+            t_val = time.perf_counter()
+            validation = (evaluate_cell(wd, cfg, validation_protocols(config), config, split=cfg.data.val_split)
+                          if _split_size(cfg, cfg.data.val_split) else {})  # a dataset without a val split
+            validated = time.perf_counter() - t_val
             t_eval = time.perf_counter()
             scores = evaluate_cell(wd, cfg, protocols, config)
             evaluated = time.perf_counter() - t_eval
@@ -286,7 +323,8 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[
                            "config": json.loads(cfg.to_json_best_effort()), "results": scores,
                            "train_seconds": timing.get("seconds"), "trained": timing.get("how"),
                            "group": timing.get("group"), "eval_seconds": evaluated,
-                           "seconds": {"train": timing.get("seconds"), "evaluate": evaluated},
+                           "validation_split": cfg.data.val_split, "validation": validation,
+                           "seconds": {"train": timing.get("seconds"), "validate": validated, "evaluate": evaluated},
                            "provenance": {"train": timing.get("provenance", []), "evaluate": provenance()}}
             _write_json(os.path.join(wd, CELL_FILE), cell_result)
             results[cell] = cell_result
@@ -297,6 +335,9 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[
                     "per seed)" if side else
                     f"trained {timing.get('seconds', 0):.0f} s" if s in untrained else "already trained")
             line(cell, f"{what}, evaluated {evaluated:.0f} s")
+            if preemption.requested():
+                raise preemption.Stopped(None, preemption.requested(),
+                                         where=f"after cell [{index[cell]}/{n}] (row {row} seed {s})")
     summary = summarize(config, workdir, rows, seeds, results)
     summary["command"] = command
     summary["provenance"] = provenance()
@@ -379,6 +420,9 @@ def summarize(config, workdir: str, rows: list[str], seeds: list[int], results: 
             for method, scores in cells[0]["results"][p].items():
                 if method != "model":  # the same inputs for every cell: taken from the first seed
                     baselines.setdefault(p, {})[method] = {m: scores[m] for m, _, _ in TABLE_METRICS}
+        entry["validation"] = {p: {m: _stats([c["validation"][p]["model"][m] for c in cells])
+                                   for m, _, _ in TABLE_METRICS}
+                               for p in validation_protocols(config) if all(p in c.get("validation", {}) for c in cells)}
         out_rows.append(entry)
     by_row = {e["row"]: e for e in out_rows}
     slam = {row: by_row[row]["protocols"] for row in parse_list(config.slam_rows, "slam_rows") if row in by_row}
@@ -759,6 +803,15 @@ def markdown(summary: dict) -> str:
                 c = (e.get("diff_to_reference", {}).get(p) or {}).get(m)
                 if c:
                     lines.append(f"| {e['row']} | {m.upper()} | {_comparison_cells(c, factor, DIGITS[m])} |")
+        lines.append("")
+    val_protocols = [p for p in main if all(p in (e.get("validation") or {}) for e in summary["rows"])]
+    for p in val_protocols:
+        lines += [f"## Validation split, protocol `{p}` (what a study decides on)", "",
+                  "| row | RMSE (mm) | MAE (mm) | REL |", "|---|---:|---:|---:|"]
+        for e in summary["rows"]:
+            v = e["validation"][p]
+            lines.append(f"| {e['row']} | {_fmt(v['rmse'], 1000, 1)} | {_fmt(v['mae'], 1000, 1)} | "
+                         f"{_fmt(v['rel'], 1, 4)} |")
         lines.append("")
     lines += [f"Mean ± standard deviation over the {n} seeds {summary['seeds']}. Δ: the mean over seeds "
               f"of the row's score minus row {ref}'s under the same seed (a seed gives every row the "
