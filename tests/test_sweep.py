@@ -108,10 +108,16 @@ def test_a_missing_dataset_is_written_from_the_sweep_config(tmp_path):
     assert (tmp_path / "data" / "split.json").stat().st_mtime_ns == stamp
 
 
-def test_paper_numbers_are_read_from_the_tables(shared_dir):
+def test_paper_numbers_are_packaged_or_read_from_a_tables_file(shared_dir, tmp_path, capsys):
     from tofjax import sweep
 
     cfg = load_config("sweeps/ablation")
+    assert sweep.paper_tables(cfg) == sweep.paper_tables(load_config("sweeps/ablation"))
+    cfg.paper_tables = str(shared_dir / "reference" / "PAPER_TABLES.md")
+    assert sweep.paper_tables(cfg) == sweep.paper_tables(load_config("sweeps/ablation"))
+    cfg.paper_tables = str(tmp_path / "none.md")
+    assert sweep.paper_tables(cfg) == {} and "not found" in capsys.readouterr().err
+    cfg.paper_tables = ""
     tables = sweep.paper_tables(cfg)
     assert tables["ablation"]["F"] == {"rmse_mm": 924.07, "rel": 0.0501, "gflops": 507.49}
     assert tables["ablation"]["F_sparse_to_dense"]["rmse_mm"] == 974.32

@@ -23,7 +23,6 @@ import csv
 import json
 import math
 import os
-import re
 import sys
 import time
 from typing import Callable
@@ -600,18 +599,7 @@ def paired_differences(protocols: dict, reference: str, num_seeds: int, metric: 
             if p != reference and len(stats[metric]["values"]) == num_seeds}
 
 
-# -- the paper's claims, checked on the table --
-
-# (claim, better row, worse row): "better" has the lower mean RMSE. From the paper's ablation text.
-PAPER_PAIRS = (
-    ("3D branch helps without MXCA (D better than B)", "D", "B"),
-    ("3D branch helps with MXCA (F better than E)", "F", "E"),
-    ("SPN helps in the base model (B better than A)", "B", "A"),
-    ("SPN helps with MXCA and 3D (F better than C)", "F", "C"),
-    ("MXCA helps without 3D (E better than B)", "E", "B"),
-    ("MXCA helps with 3D (F better than D)", "F", "D"),
-    ("JPP helps (F better than F_sparse_to_dense)", "F", "F_sparse_to_dense"),
-)
+# -- the paper's claims (tofjax.studies.paper.PAIRS), checked on the table --
 
 
 def paper_checks(summary: dict, protocol: str = "tof_visual", metric: str = "rmse") -> list[dict]:
@@ -624,6 +612,7 @@ def paper_checks(summary: dict, protocol: str = "tof_visual", metric: str = "rms
     and 3D" as the per-seed (C - F) - (A - B); "F beats a fill" as F against the fill's score on
     the same inputs."""
     from tofjax.studies import paired as paired_stats
+    from tofjax.studies.paper import PAIRS
 
     values = {e["row"]: cell_values(summary, e["row"], protocol, metric)
               for e in summary["rows"] if protocol in e["protocols"]}
@@ -642,7 +631,7 @@ def paper_checks(summary: dict, protocol: str = "tof_visual", metric: str = "rms
         best_other = min((r for r in values if r != "F"), key=means.get)
         claim(f"F has the lowest RMSE of all rows (F against the best other row, {best_other})",
               values["F"], values[best_other], "lower", ("F", best_other))
-    for text, better, worse in PAPER_PAIRS:
+    for text, better, worse in PAIRS:
         if better in values and worse in values:
             claim(text, values[better], values[worse], "lower", (better, worse))
     if all(r in values for r in "ABCF"):
@@ -667,41 +656,21 @@ def paper_checks(summary: dict, protocol: str = "tof_visual", metric: str = "rms
     return out
 
 
-# -- the paper's numbers, read from PAPER_TABLES.md --
-
-# SLAM-table label in PAPER_TABLES.md -> our protocol (SuperPoint-SLAM has none: no weights offline).
-PAPER_SLAM_ROWS = {"ORB-SLAM3": "tof_visual", "VINS-Mono": "shi_tomasi", "SuperPoint-SLAM": None,
-                   "no backend optimisation": "no_ba", "tracking degradation, 50% visual points": "slam50",
-                   "tracking degradation, 20% visual points": "slam20", "no SLAM input (0% visual points)": "slam0"}
-
-
-def default_paper_tables() -> str:
-    """../shared/reference/PAPER_TABLES.md beside the repository this package lives in."""
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    return os.path.join(os.path.dirname(here), "shared", "reference", "PAPER_TABLES.md")
-
+# -- the paper's numbers (tofjax.studies.paper) --
 
 def paper_tables(config) -> dict:
-    """{"ablation": {row: {"rmse_mm", "rel"}}, "slam": {label: {"protocol", "rmse_mm", "mae_mm"}}}
-    from the paper's tables file (config.paper_tables, "" = default_paper_tables()); {} and a
-    warning if it is missing."""
-    path = config.paper_tables or default_paper_tables()
+    """{"ablation": {row: {"rmse_mm", "rel", ...}}, "slam": {label: {"protocol", "rmse_mm",
+    "mae_mm"}}}: the numbers packaged in tofjax.studies.paper, or those of config.paper_tables,
+    a file laid out as PAPER_TABLES.md ("" = the packaged ones); {} and a warning if it is missing."""
+    from tofjax.studies import paper
+
+    path = config.get("paper_tables", "")
+    if not path:
+        return paper.tables()
     if not os.path.exists(path):
         print(f"tofjax sweep: warning: {path}: not found; the paper's columns stay empty", file=sys.stderr)
         return {}
-    with open(path, encoding="utf-8") as f:
-        text = f.read()
-    out: dict = {"ablation": {}, "slam": {}}
-    for m in re.finditer(r"^\| ([A-F]) \|(?: [^|]+ \|){4} ([\d.]+) \| ([\d.]+) \| ([\d.]+) \|$", text, re.M):
-        out["ablation"][m.group(1)] = {"rmse_mm": float(m.group(2)), "rel": float(m.group(3)),
-                                       "gflops": float(m.group(4))}
-    m = re.search(r"^\| sparse-to-dense \(w/o JPP\)[^|]*\| ([\d.]+) \|$", text, re.M)
-    if m:
-        out["ablation"]["F_sparse_to_dense"] = {"rmse_mm": float(m.group(1)), "rel": None}
-    for label, protocol in PAPER_SLAM_ROWS.items():
-        m = re.search(rf"^\| {re.escape(label)} \|[^|]*\| ([\d.]+) \| ([\d.]+) \|$", text, re.M)
-        if m:
-            out["slam"][label] = {"protocol": protocol, "rmse_mm": float(m.group(1)), "mae_mm": float(m.group(2))}
+    out = paper.read_tables(path)
     if len(out["ablation"]) < 7:
         print(f"tofjax sweep: warning: {path}: found the paper's numbers for rows "
               f"{sorted(out['ablation'])} only", file=sys.stderr)

@@ -37,7 +37,9 @@ def get_config():
     c.baselines = "nearest,idw"  # classical fills scored beside the model (tofjax.baselines)
     c.eval_split = "test"
     c.eval_max_batches = -1  # -1: the whole split
-    c.paper_tables = ""  # "": ../shared/reference/PAPER_TABLES.md beside the repository
+    # The paper's numbers: "" = those packaged in tofjax.studies.paper (from PAPER_TABLES.md); or a
+    # file laid out as PAPER_TABLES.md.
+    c.paper_tables = ""
     # Rows trained elsewhere on the same batches, paired by seed with one of ours (comma list of
     # files, tofjax.sweep.EXTERNAL_FORMAT; a bare name is looked up beside this config): the torch
     # reference's own-init runs of row F on this config's batches (its reference_runs README).
