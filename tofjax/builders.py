@@ -128,6 +128,8 @@ def make_train_loader(config: ml_collections.ConfigDict, *, loader_fn: Callable 
     loader_fn = loader_fn or default_loader_fn()
     d = config.data
     extra = {"start_batch": start_batch} if start_batch else {}  # stand-in loaders need not know it
+    if d.get("max_unreadable", 0) > 0:
+        extra["max_unreadable"] = int(d.max_unreadable)
     return loader_fn(d.root, d.train_split, batch_size=parallel.local_batch_size(config.batch_size),
                      num_points=d.num_points, seed=config.seed, train=True, input_mode=d.input_mode,
                      visual_keep_fraction=d.visual_keep_fraction, num_epochs=None,

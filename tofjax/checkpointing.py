@@ -36,6 +36,9 @@ NON_STRUCTURAL = {"model": {"knn_block_size", "init", "dcn_modulation_init"}}
 RESUME_FREE = frozenset({"name", "log_every_steps", "checkpoint_every_steps", "keep_checkpoints",
                          "keep_best", "num_train_steps", "num_epochs", "data.worker_count",
                          "model.knn_block_size"})
+# Fields added after checkpoints (and sweep cells) were written, with the value that behaves as
+# the code did before: a saved config without one is read as having that value.
+ADDED_FIELDS = {"data.max_unreadable": 0}
 
 
 
@@ -87,11 +90,58 @@ def _config_json(config: ml_collections.ConfigDict) -> dict:
 
 def save(manager: ocp.CheckpointManager, step: int, state: Any, data_iterator: Any,
          config: ml_collections.ConfigDict, metrics: dict | None = None) -> None:
-    """Save one step. data_iterator: a grain DatasetIterator (or None: an empty JSON item)."""
+    """Save one step. data_iterator: a grain DatasetIterator, a SavedPosition (or None: an empty
+    JSON item).
+
+    A write that fails on the storage (no space left, an I/O error: an OSError anywhere in the
+    exception's chain) is CheckpointWriteError, one line naming the step's folder and the
+    previous checkpoint, which stays intact (orbax writes into a temporary folder and renames it
+    only when complete; the next manager removes the leftover) and is what a rerun resumes from.
+    """
     items = {"state": ocp.args.StandardSave(state), "config": ocp.args.JsonSave(_config_json(config))}
     if data_iterator is not None:
         items["dataset"] = grain.checkpoint.CheckpointSave(data_iterator)
-    manager.save(int(step), args=ocp.args.Composite(**items), metrics=metrics, force=True)
+    previous = manager.latest_step()
+    try:
+        manager.save(int(step), args=ocp.args.Composite(**items), metrics=metrics, force=True)
+    except Exception as e:
+        cause = _os_error_in(e)
+        if cause is None:
+            raise
+        kept = f"checkpoint {previous} is intact and a rerun resumes from it" if previous is not None \
+            else "there is no earlier checkpoint"
+        raise CheckpointWriteError(f"{os.path.join(str(manager.directory), str(step))}: cannot write the "
+                                   f"checkpoint ({type(cause).__name__}: {_first_line(cause)}); {kept}") from e
+
+
+class CheckpointWriteError(CheckpointError):
+    """A checkpoint could not be written (the storage failed); the previous one is intact."""
+
+
+def _os_error_in(error: BaseException) -> OSError | None:
+    seen = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, OSError):
+            return error
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return None
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0][:200] if text else ""
+
+
+class SavedPosition:
+    """A data position read earlier (`DatasetIterator.get_state()`), saved as grain saves one:
+    the checkpoint of the last good step when the next batch failed to load."""
+
+    def __init__(self, state: dict | bytes):
+        self._state = state
+
+    def get_state(self) -> bytes:  # (bytes: the state of an iterator that is not grain's own)
+        return self._state if isinstance(self._state, bytes) else json.dumps(self._state, indent=4).encode()
 
 
 def check_compatible(saved: dict, config: ml_collections.ConfigDict, where: str) -> None:
@@ -116,6 +166,9 @@ def config_changes(saved: dict, config: ml_collections.ConfigDict,
     """
     old, new = dict(flatten_config(saved)), dict(flatten_config(_config_json(config)))
     absent = "<absent>"
+    for key, default in ADDED_FIELDS.items():  # written before the field existed: its default
+        if key in new and key not in old:
+            old[key] = default
     return [(k, old.get(k, absent), new.get(k, absent)) for k in sorted(set(old) | set(new))
             if k not in ignore and old.get(k, absent) != new.get(k, absent)]
 

@@ -22,12 +22,19 @@ from tofjax.errors import ConfigError, UsageError
 
 
 def initialize(coordinator_address: str | None = None, num_processes: int | None = None,
-               process_id: int | None = None) -> None:
+               process_id: int | None = None, peer_timeout_s: int | None = None) -> None:
     """Join a multi-process run (jax.distributed). With no arguments, JAX detects the cluster
     itself where it can (TPU pod slices, SLURM, ...); on CPU the collectives use gloo.
 
-    Must run before anything touches a device. A single process without a cluster: no-op.
+    peer_timeout_s: seconds without a heartbeat after which the coordination service declares a
+    process lost and ends the others (default preemption.DEFAULT_PEER_TIMEOUT_S). Must run
+    before anything touches a device. A single process without a cluster: no-op.
     """
+    from tofjax.preemption import DEFAULT_PEER_TIMEOUT_S
+
+    timeout = int(peer_timeout_s if peer_timeout_s is not None else DEFAULT_PEER_TIMEOUT_S)
+    if timeout < 1:
+        raise UsageError(f"--peer_timeout={peer_timeout_s}: must be at least 1 second")
     given = [v is not None for v in (coordinator_address, num_processes, process_id)]
     if any(given) and not all(given):
         raise UsageError("--coordinator_address, --num_processes and --process_id go together")
@@ -36,9 +43,10 @@ def initialize(coordinator_address: str | None = None, num_processes: int | None
     if jax.config.jax_platforms in (None, "", "cpu") or str(jax.config.jax_platforms).startswith("cpu"):
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     if all(given):
-        jax.distributed.initialize(coordinator_address, int(num_processes), int(process_id))
+        jax.distributed.initialize(coordinator_address, int(num_processes), int(process_id),
+                                   heartbeat_timeout_seconds=timeout)
     else:
-        jax.distributed.initialize()
+        jax.distributed.initialize(heartbeat_timeout_seconds=timeout)
 
 
 def _cluster_detected() -> bool:

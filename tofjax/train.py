@@ -20,13 +20,13 @@ import ml_collections
 import numpy as np
 import optax
 
-from tofjax import checkpointing, losses, parallel
+from tofjax import checkpointing, losses, parallel, preemption
 from tofjax.builders import (  # noqa: F401  (re-exported: train.build_model etc. as before)
     TrainState, abstract_train_state, build_model, create_train_state, data_source_kwargs,
     default_loader_fn, dummy_batch, learning_rate_fn, make_optimizer, model_config_from,
     num_train_samples, resolve_steps_per_epoch, train_state_from_variables)
 from tofjax.builders import make_train_loader
-from tofjax.errors import ConfigError, NonFiniteError  # noqa: F401  (re-exported)
+from tofjax.errors import ConfigError, DataError, NonFiniteError  # noqa: F401  (re-exported)
 from tofjax.evaluate import eval_step  # noqa: F401  (re-exported)
 from tofjax.logging_utils import compiling
 
@@ -128,8 +128,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
     model / loader_fn default to ToFormer(config.model) and tofjax.data.pipeline.make_loader; tests
     pass small stand-ins. Logs: WORKDIR/train.jsonl, WORKDIR/val.jsonl, WORKDIR/tb/.
     Resuming: see `check_resume_config` (changed fields) and `restore_newest_intact` (a corrupt
-    latest checkpoint). The loop itself is `run_training_loop`.
+    latest checkpoint). The loop itself is `run_training_loop` (also for SIGTERM / SIGINT: a
+    checkpoint, then preemption.Stopped).
     """
+    with preemption.stop_signals():  # from the start: a signal while restoring stops after one step
+        return _train_and_evaluate(config, workdir, model=model, loader_fn=loader_fn, progress=progress,
+                                   allow_config_change=allow_config_change)
+
+
+def _train_and_evaluate(config, workdir: str, *, model, loader_fn, progress: bool, allow_config_change: bool):
     from tofjax.evaluate import Evaluator
 
     validate_config(config)
@@ -210,7 +217,21 @@ def run_training_loop(state, p_step, data_it, *, config: ml_collections.ConfigDi
     config.eval_every_epochs-th epoch and at the last step; its "rmse" ranks the checkpoints.
     `manager` (checkpoints written with `config`) is waited for and closed at the end.
     Returns the final state.
+
+    SIGTERM / SIGINT (`tofjax.preemption`): at the next step boundary (several processes: the
+    same step in all) a checkpoint of that step is saved, pending saves are waited for and
+    preemption.Stopped is raised. A collective failing because another process is gone raises
+    preemption.PeerLost; a training file that cannot be read, DataError naming it and the step
+    (after a checkpoint of the last good step).
     """
+    with preemption.stop_signals():
+        return _training_loop(state, p_step, data_it, config=config, mesh=mesh, manager=manager,
+                              steps_per_epoch=steps_per_epoch, start=start, dropout_base=dropout_base,
+                              train_logs=train_logs, seeds=seeds, validate=validate, progress=progress)
+
+
+def _training_loop(state, p_step, data_it, *, config, mesh, manager, steps_per_epoch: int, start: int,
+                   dropout_base, train_logs: Sequence, seeds, validate, progress: bool):
     from tqdm.auto import tqdm
 
     stacked = seeds is not None
@@ -222,58 +243,103 @@ def run_training_loop(state, p_step, data_it, *, config: ml_collections.ConfigDi
     ckpt_every = config.checkpoint_every_steps if config.checkpoint_every_steps > 0 else steps_per_epoch
     sched = [tuple(r) for r in config.loss.scale_weights]
     skipped = np.zeros(k, np.int64)  # per seed
+    max_unreadable = int(config.data.get("max_unreadable", 0))
+    unreadable: set = set()  # records this process found unreadable and skipped (data.max_unreadable > 0)
     bar = tqdm(range(start, total), initial=start, total=total,
                desc=f"train seeds {list(seeds)}" if stacked else "train",
                disable=not (progress and parallel.is_primary()))  # progress from process 0 only
+
+    def load(done: int, state, saved: bool) -> dict:
+        """The batch of step done + 1, on the devices. A training file that cannot be read is
+        one line naming it and the step, after a checkpoint of step `done` (the last good one)."""
+        position = data_it.get_state() if hasattr(data_it, "get_state") else None
+        try:
+            host = next(data_it)
+        except DataError as e:
+            where = f"{e} (the batch of training step {done + 1})"
+            if done > start and not saved and position is not None:
+                checkpointing.save(manager, done, state, checkpointing.SavedPosition(position), config)
+                manager.wait_until_finished()
+                where += f"; checkpoint of step {done} saved"
+            elif done > 0:
+                where += f"; the last checkpoint is step {manager.latest_step()}"
+            raise DataError(where) from None
+        if "unreadable" in host:  # counted by the loader (data.max_unreadable), not a model input
+            host = dict(host)
+            unreadable.update(int(r) for r in np.ravel(host.pop("unreadable")) if r >= 0)
+            if len(unreadable) > max_unreadable:
+                raise DataError(f"{len(unreadable)} unreadable training files by step {done + 1}, more than "
+                                f"config.data.max_unreadable={max_unreadable} (each is named in the log above)")
+        return parallel.shard_batch(host, mesh)
+
     # No host round trip per step: steps are dispatched asynchronously, the next batch is
     # loaded and put on the devices while the current step runs, and the metrics (the
     # non-finite flags of every step since the last read included) are read at log steps.
     # on_nonfinite="stop" reads the flag every step, since it must stop at that step.
-    batch = parallel.shard_batch(next(data_it), mesh) if start < total else None
-    pending: list = []  # the device-side `finite` flag(s) of each step since the last read
-    for step in bar:
-        epoch = step // steps_per_epoch
-        scale_weights = losses.scale_weights_for_epoch(epoch, sched)
-        weights = jnp.asarray(scale_weights, jnp.float32)
-        step_key = fold(dropout_base, step)
-        if step == start:  # compiled ahead, then every process waits for the slowest
-            with compiling(f"the train step of {k} seeds side by side" if stacked else "the train step"):
-                p_step = p_step.lower(state, batch, weights, step_key).compile()
-            parallel.barrier("train step compiled")
-        state, m = p_step(state, batch, weights, step_key)
-        pending.append(m["finite"])
-        done = step + 1
-        log_now = done % config.log_every_steps == 0 or done == total
-        if log_now or config.on_nonfinite == "stop":
-            flags = np.asarray(parallel.fetch(pending), bool).reshape(len(pending), k)  # (steps, seeds)
-            pending = []
-            skipped += (~flags).sum(0)
-            bad = [done - len(flags) + 1 + i for i in np.flatnonzero(~flags.all(1))]
-            if bad:
-                who = f" for seed(s) {[s for s, b in zip(seeds, ~flags.all(0)) if b]}" if stacked else ""
-                msg = f"step {', '.join(map(str, bad))}: non-finite loss or gradient{who}"
-                if config.on_nonfinite == "stop":
-                    raise NonFiniteError(msg + "; stopping (config.on_nonfinite='stop')")
-                log.warning("%s; update skipped (%s so far)", msg, " ".join(map(str, skipped)))
-            if log_now:
-                m = parallel.fetch(m)
-                rows = [{name: v[i] for name, v in m.items()} for i in range(k)] if stacked else [m]
-                for row, count, train_log in zip(rows, skipped, train_logs):
-                    train_log.write_scalars(done, {**row, "epoch": epoch + 1, "skipped_steps": count,
-                                                   **dict(zip(("w_full", "w_half", "w_quarter"), scale_weights))})
-                bar.set_postfix(loss=" ".join(f"{float(r['loss']):.4f}" for r in rows), epoch=epoch + 1)
-        end_of_epoch = done % steps_per_epoch == 0
-        val_metrics = None
-        if validate is not None and ((end_of_epoch and (epoch + 1) % config.eval_every_epochs == 0)
-                                     or done == total):
-            val_metrics = validate(state, done)
-        if done % ckpt_every == 0 or done == total or val_metrics is not None:
-            # Before the next batch is drawn: the saved data position is `done` batches.
-            checkpointing.save(manager, done, state, data_it, config,
-                               metrics={"rmse": val_metrics["rmse"]}
-                               if val_metrics and np.isfinite(val_metrics["rmse"]) else None)
-        if done < total:
-            batch = parallel.shard_batch(next(data_it), mesh)
+    step = start
+    try:
+        batch = load(start, state, saved=True) if start < total else None
+        pending: list = []  # the device-side `finite` flag(s) of each step since the last read
+        for step in bar:
+            epoch = step // steps_per_epoch
+            scale_weights = losses.scale_weights_for_epoch(epoch, sched)
+            weights = jnp.asarray(scale_weights, jnp.float32)
+            step_key = fold(dropout_base, step)
+            if step == start:  # compiled ahead, then every process waits for the slowest
+                with compiling(f"the train step of {k} seeds side by side" if stacked else "the train step"):
+                    p_step = p_step.lower(state, batch, weights, step_key).compile()
+                parallel.barrier("train step compiled")
+            state, m = p_step(state, batch, weights, step_key)
+            pending.append(m["finite"])
+            done = step + 1
+            log_now = done % config.log_every_steps == 0 or done == total
+            if log_now or config.on_nonfinite == "stop":
+                flags = np.asarray(parallel.fetch(pending), bool).reshape(len(pending), k)  # (steps, seeds)
+                pending = []
+                skipped += (~flags).sum(0)
+                bad = [done - len(flags) + 1 + i for i in np.flatnonzero(~flags.all(1))]
+                if bad:
+                    who = f" for seed(s) {[s for s, b in zip(seeds, ~flags.all(0)) if b]}" if stacked else ""
+                    msg = f"step {', '.join(map(str, bad))}: non-finite loss or gradient{who}"
+                    if config.on_nonfinite == "stop":
+                        raise NonFiniteError(msg + "; stopping (config.on_nonfinite='stop')")
+                    log.warning("%s; update skipped (%s so far)", msg, " ".join(map(str, skipped)))
+                if log_now:
+                    m = parallel.fetch(m)
+                    rows = [{name: v[i] for name, v in m.items()} for i in range(k)] if stacked else [m]
+                    # (summed over processes: a file two processes met counts twice)
+                    extra = ({"unreadable_files": int(parallel.sum_over_processes([len(unreadable)])[0])}
+                             if max_unreadable > 0 else {})
+                    for row, count, train_log in zip(rows, skipped, train_logs):
+                        train_log.write_scalars(done, {**row, "epoch": epoch + 1, "skipped_steps": count, **extra,
+                                                       **dict(zip(("w_full", "w_half", "w_quarter"), scale_weights))})
+                    bar.set_postfix(loss=" ".join(f"{float(r['loss']):.4f}" for r in rows), epoch=epoch + 1)
+            end_of_epoch = done % steps_per_epoch == 0
+            val_metrics = None
+            if validate is not None and ((end_of_epoch and (epoch + 1) % config.eval_every_epochs == 0)
+                                         or done == total):
+                val_metrics = validate(state, done)
+            saved = done % ckpt_every == 0 or done == total or val_metrics is not None
+            if saved:
+                # Before the next batch is drawn: the saved data position is `done` batches.
+                checkpointing.save(manager, done, state, data_it, config,
+                                   metrics={"rmse": val_metrics["rmse"]}
+                                   if val_metrics and np.isfinite(val_metrics["rmse"]) else None)
+            # Every process asks at every step (several processes: JAX's preemption sync point).
+            stop = preemption.stop_reason(done)
+            if stop is not None and done < total:
+                if not saved:
+                    checkpointing.save(manager, done, state, data_it, config)
+                bar.close()
+                manager.wait_until_finished()
+                manager.close()
+                raise preemption.Stopped(done, stop)
+            if done < total:
+                batch = load(done, state, saved)
+    except (ValueError, RuntimeError) as e:
+        if preemption.is_peer_loss(e):
+            raise preemption.peer_lost(e, step + 1, manager.latest_step()) from None
+        raise
     manager.wait_until_finished()
     manager.close()
     return state

@@ -5,7 +5,9 @@ commands can run in-process, e.g. from tests and the demo), ml_collections confi
 One convention for all commands: flag names use underscores, and the hyphenated spelling of a
 name is accepted too (`--state-dict` == `--state_dict`), so older command lines keep working.
 Errors print `tofjax <cmd>: error: <message>` on one line. Exit status: 0 success, 2 a usage or
-input error (nothing was written), 1 a check that ran and failed.
+input error (nothing was written), 1 a check that ran and failed; training also 75 (stopped by
+SIGTERM / SIGINT with a checkpoint saved: rerun to resume) and 76 (a peer process was lost),
+see tofjax.preemption.
 """
 
 from __future__ import annotations
@@ -252,7 +254,14 @@ def one_line_errors(prog: str):
             except _Finished:
                 return 0
             except TofjaxError as e:  # expected: one line; anything else keeps its traceback
-                print(f"{prog}: error: {_first_line(e)}", file=sys.stderr)
+                from tofjax import preemption
+
+                if isinstance(e, preemption.Stopped):  # not an error: a requeue reruns the command
+                    print(f"{prog}: {_first_line(e)}", file=sys.stderr, flush=True)
+                    return e.exit_status
+                print(f"{prog}: error: {_first_line(e)}", file=sys.stderr, flush=True)
+                if isinstance(e, preemption.PeerLost):
+                    preemption.exit_now(e.exit_status)  # jax.distributed's shutdown would wait for the lost peer
                 return e.exit_status
 
         return main

@@ -13,10 +13,16 @@ def define_flags(fv) -> None:
     flags.DEFINE_integer("num_processes", None, "processes in the run", flag_values=fv)
     flags.DEFINE_integer("process_id", None, "this process's index, 0 .. num_processes - 1",
                          flag_values=fv)
+    from tofjax.preemption import DEFAULT_PEER_TIMEOUT_S
+
+    flags.DEFINE_integer("peer_timeout", DEFAULT_PEER_TIMEOUT_S,
+                         "several processes: seconds without a heartbeat after which a process counts "
+                         "as lost and the others end (jax.distributed's heartbeat timeout)", flag_values=fv)
 
 
 def initialize(fv) -> None:
     """Join the run before any device is touched (a no-op for one process without a cluster)."""
     from tofjax import parallel
 
-    parallel.initialize(fv.coordinator_address, fv.num_processes, fv.process_id)
+    parallel.initialize(fv.coordinator_address, fv.num_processes, fv.process_id,
+                        peer_timeout_s=fv.peer_timeout)

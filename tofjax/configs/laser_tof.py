@@ -31,6 +31,10 @@ def get_config() -> ml_collections.ConfigDict:
     d.val_split = "val"
     d.test_split = "test"
     d.worker_count = 0  # grain worker processes; 0 = in-process (deterministic, checkpointable)
+    # Training files that cannot be read (truncated PNG, a map of another size): 0 = the first is
+    # an error naming it and the step; N > 0 = up to N are replaced by the next readable record
+    # and counted (train.jsonl's unreadable_files), one more is the error.
+    d.max_unreadable = 0
     # metres: sparse input and GT are clipped to this range by the loader, in training,
     # evaluation and predict alike (keep it equal to model.max_depth and loss.max_depth).
     d.max_depth = 40.0

@@ -12,6 +12,7 @@ processes, so the same seed gives the same batches bit for bit with 0, 1 or 2 wo
 from __future__ import annotations
 
 import json
+import logging
 import os
 
 import grain
@@ -26,6 +27,7 @@ from tofjax.data.synthetic import intrinsics_for_size
 
 INPUT_MODES = ("tof", "tof_visual")
 DATA_FORMATS = ("laser_tof", "nyu")
+_log = logging.getLogger("tofjax.data")
 
 
 def read_dataset_intrinsics(root: str, name: str = "intrinsics.json"):
@@ -160,7 +162,8 @@ class ProcessRecord:
 
     def __init__(self, source, *, num_points: int, seed: int, train: bool, visual_keep_fraction: float,
                  augment_cfg: AugmentConfig | None, local_batch: int = 1, process_index: int = 0,
-                 process_count: int = 1, num_real: int | None = None, max_depth: float = 40.0):
+                 process_count: int = 1, num_real: int | None = None, max_depth: float = 40.0,
+                 max_unreadable: int = 0):
         self.source, self.num_points, self.seed, self.train = source, num_points, int(seed), train
         if not 0.0 <= float(visual_keep_fraction) <= 1.0:
             raise DataError(f"visual_keep_fraction: must be in [0, 1], got {visual_keep_fraction}")
@@ -174,6 +177,9 @@ class ProcessRecord:
         # evaluation (every process must run as many batches): their GT is zero, so they have no
         # valid pixel and drop out of every metric.
         self.num_real = None if num_real is None else int(num_real)
+        # > 0: a record that cannot be read is replaced by the next readable one and the sample
+        # names those it passed over ("unreadable"); the training loop counts them.
+        self.max_unreadable = int(max_unreadable)
         self._perm = (None, None)
 
     def global_index(self, index: int) -> int:
@@ -192,9 +198,30 @@ class ProcessRecord:
             pos = int(cached[1][pos])
         return int(pos), epoch
 
+    def load(self, record: int) -> tuple[dict, list[int]]:
+        """(the record's maps, the unreadable records passed over to get them).
+
+        Any failure to read is a DataError whose message starts with the file; with
+        max_unreadable > 0 the next records are tried in order (the same ones every time, so
+        batches and resumes stay exact) and each skipped one is logged by name.
+        """
+        passed = []
+        for tried in range(self.n):
+            r = (record + tried) % self.n
+            try:
+                return self.source.load(r), passed
+            except (DataError, OSError, ValueError, KeyError, IndexError) as e:
+                error = e if isinstance(e, DataError) else DataError(f"record {r}: {type(e).__name__}: {e}")
+                if self.max_unreadable <= 0:
+                    raise error from None
+                _log.warning("skipping an unreadable training file (config.data.max_unreadable=%d): %s",
+                             self.max_unreadable, str(error).splitlines()[0])
+                passed.append(r)
+        raise DataError(f"dataset: none of its {self.n} records can be read")
+
     def __call__(self, index: int, _element=None) -> dict:
         record, epoch = self.record_for(index)
-        rec = self.source.load(record)
+        rec, passed_over = self.load(record)
         sparse = rec["tof"]
         if rec.get("visual") is not None:
             # Fixed per record (no epoch): an evaluation protocol must see the same points.
@@ -208,7 +235,12 @@ class ProcessRecord:
             rgb, sparse, gt, K = augment(rgb, sparse, gt, K, rng, self.augment_cfg)
         if self.num_real is not None and self.global_index(index) >= self.num_real:
             gt = np.zeros_like(gt)
-        return assemble_sample(rgb, sparse, gt, K, self.num_points, rng, max_depth=self.max_depth)
+        sample = assemble_sample(rgb, sparse, gt, K, self.num_points, rng, max_depth=self.max_depth)
+        if self.max_unreadable > 0:  # the records passed over, -1 padded (more is an error anyway)
+            ids = np.full(self.max_unreadable + 1, -1, np.int64)
+            ids[:min(len(passed_over), len(ids))] = passed_over[:len(ids)]
+            sample["unreadable"] = ids
+        return sample
 
 
 def _shard(shard_index, shard_count):
@@ -222,14 +254,17 @@ def make_dataset(source, *, batch_size: int, num_points: int = 2000, seed: int =
                  visual_keep_fraction: float = 1.0, num_epochs: int | None = None, worker_count: int = 0,
                  drop_remainder: bool | None = None, shard_index: int | None = None,
                  shard_count: int | None = None, augment_cfg: AugmentConfig | None = None,
-                 read_threads: int = 2, start_batch: int = 0, max_depth: float = 40.0) -> grain.IterDataset:
+                 read_threads: int = 2, start_batch: int = 0, max_depth: float = 40.0,
+                 max_unreadable: int = 0) -> grain.IterDataset:
     """grain IterDataset of this process's batches from any source with __len__ and load(i).
 
     batch_size is the per-process batch L (the global batch is L x shard_count); shard_index /
     shard_count default to jax.process_index() / jax.process_count(). See ProcessRecord for
     the order, which does not depend on the process count. start_batch skips that many global
     batches (resuming a run written by another number of processes). Sparse input and GT are
-    clipped to max_depth metres.
+    clipped to max_depth metres. max_unreadable > 0: see ProcessRecord.load (the batches then
+    carry "unreadable" (B, max_unreadable + 1) int64: the records each sample passed over, -1
+    padded).
     """
     if len(source) == 0:
         raise DataError("dataset: the split has no records")
@@ -252,7 +287,7 @@ def make_dataset(source, *, batch_size: int, num_points: int = 2000, seed: int =
     fn = ProcessRecord(source, num_points=num_points, seed=seed, train=train,
                        visual_keep_fraction=visual_keep_fraction, augment_cfg=augment_cfg,
                        local_batch=batch_size, process_index=index, process_count=count, num_real=num_real,
-                       max_depth=max_depth)
+                       max_depth=max_depth, max_unreadable=max_unreadable)
     ds = ds.map_with_index(fn)
     if start_batch:
         ds = ds[int(start_batch) * batch_size:]
