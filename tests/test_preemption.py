@@ -275,3 +275,55 @@ def test_max_unreadable_skips_and_counts(tiny_dataset, tmp_path):
     assert [r["step"] for r in rows] == list(range(1, 7))
     # 6 steps of 4 over 6 frames: every frame comes up, the broken one is skipped and counted once.
     assert rows[-1]["unreadable_files"] == 1 and rows[0]["unreadable_files"] in (0, 1)
+
+
+# -- seeds side by side, and a sweep --
+
+def test_seeds_side_by_side_stop_and_resume_bit_for_bit(tmp_path):
+    from tofjax import multiseed
+
+    records = make_records(8, 16, 24, 8)
+    cfg = tiny_config(num_train_steps=6, checkpoint_every_steps=100)
+
+    def run(name, loader_fn):
+        return multiseed.train_seeds_in_parallel(cfg, [0, 1], str(tmp_path / name / "group"),
+                                                 [str(tmp_path / name / f"seed_{s}") for s in (0, 1)],
+                                                 model=TinyNet(), loader_fn=loader_fn)
+
+    run("straight", loader_fn_for(records))
+    with pytest.raises(preemption.Stopped) as stopped:
+        run("stopped", _signalling_loader(records, 3, signal.SIGTERM))
+    assert checkpointing.make_manager(str(tmp_path / "stopped" / "group")).latest_step() == stopped.value.step
+    run("stopped", loader_fn_for(records))
+    for s in (0, 1):
+        a, b = _losses(tmp_path / "straight" / f"seed_{s}"), _losses(tmp_path / "stopped" / f"seed_{s}")
+        assert sorted(a) == sorted(b) == list(range(1, 7)) and all(a[i] == b[i] for i in a), (s, a, b)
+
+
+def test_a_sweep_stops_after_the_cell_at_hand_with_status_75(tmp_path, monkeypatch, capsys):
+    from tofjax import sweep
+    from tofjax.commands import sweep as sweep_cmd
+
+    trained = []
+
+    def train_cell(cfg, workdir, progress):  # a cell whose training a SIGTERM interrupts
+        trained.append(workdir)
+        os.makedirs(workdir, exist_ok=True)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return 0.0
+
+    monkeypatch.setattr(sweep, "train_cell", train_cell)
+    monkeypatch.setattr(sweep, "evaluate_cell", lambda *args, **kwargs: {})
+    monkeypatch.setattr(sweep, "check_inputs", lambda *args: None)
+    monkeypatch.setattr(sweep, "_split_size", lambda *args: 0)
+    before = signal.getsignal(signal.SIGTERM)
+    config = os.path.join(REPO, "experiments", "configs", "sweeps", "ablation.py")
+    rc = sweep_cmd.main(["--config", config, "--workdir", str(tmp_path), "--config.rows=A", "--config.seeds=0,1",
+                         "--config.make_data=", "--config.train.num_train_steps=2"])
+    err = capsys.readouterr().err
+    assert rc == preemption.STOPPED_STATUS, err
+    assert err.strip().splitlines()[-1] == ("tofjax sweep: stopped after cell [1/2] (row A seed 0) by SIGTERM; "
+                                             "checkpoint saved; run the same command to resume"), err
+    assert len(trained) == 1 and (tmp_path / "A" / "seed_0" / "cell.json").exists()
+    assert not (tmp_path / "A" / "seed_1").exists()
+    assert signal.getsignal(signal.SIGTERM) == before

@@ -7,6 +7,9 @@ numbers (learning rate, seed, loss, data, ...) is refused unless --allow_config_
 Several processes: the same command in each with `--coordinator_address HOST:PORT
 --num_processes P --process_id I` (or none of them where JAX detects the cluster); see
 docs/SCALING.md.
+
+SIGTERM / SIGINT stop at the next step with a checkpoint: exit status 75, rerun the same
+command to resume. A lost peer process: 76 (`--peer_timeout`). See tofjax/preemption.py.
 """
 
 from __future__ import annotations
