@@ -227,7 +227,8 @@ def test_failed_checkpoint_write_is_one_line_and_keeps_the_previous(tmp_path, mo
 # -- an unreadable training file --
 
 def _broken_copy(root, tmp_path, how: str) -> tuple[str, str]:
-    """A copy of `root` with the first training frame's RGB truncated or its GT of another size."""
+    """A copy of `root` whose training frame first drawn in step 2 (seed 0, batch 4) has its RGB
+    truncated or its GT of another size."""
     import json
 
     import cv2
@@ -235,7 +236,9 @@ def _broken_copy(root, tmp_path, how: str) -> tuple[str, str]:
     out = str(tmp_path / "data")
     shutil.copytree(root, out)
     with open(os.path.join(out, "split.json")) as f:
-        entry = json.load(f)["train"][0]
+        entries = json.load(f)["train"]
+    # The pipeline's epoch-0 order (data.pipeline.ProcessRecord): global sample 4 opens batch 2.
+    entry = entries[int(np.random.default_rng([0, 0, 11]).permutation(len(entries))[4])]
     if how == "truncated_png":
         path = os.path.join(out, entry["rgb_name"])
         data = open(path, "rb").read()
@@ -260,12 +263,15 @@ def test_unreadable_training_file_is_one_line_with_a_checkpoint(tiny_dataset, tm
         _train_real(tmp_path / "run", root, 6)
     msg = str(err.value)
     assert "\n" not in msg and path in msg and "(the batch of training step " in msg, msg
-    step = int(msg.split("(the batch of training step ")[1].split(")")[0])
-    latest = checkpointing.make_manager(str(tmp_path / "run")).latest_step()
-    if step > 1:  # a checkpoint of the last good step
-        assert latest == step - 1 and f"checkpoint of step {step - 1} saved" in msg, msg
-    else:
-        assert latest is None
+    assert "(the batch of training step 2); checkpoint of step 1 saved" in msg, msg
+    assert checkpointing.make_manager(str(tmp_path / "run")).latest_step() == 1  # the last good step
+    # The file repaired, the run resumes from that checkpoint (data position included) on the
+    # uninterrupted run's curve.
+    shutil.copyfile(os.path.join(tiny_dataset, os.path.relpath(path, root)), path)
+    _train_real(tmp_path / "run", root, 6)
+    _train_real(tmp_path / "straight", tiny_dataset, 6)
+    a, b = _losses(tmp_path / "straight"), _losses(tmp_path / "run")
+    assert sorted(b) == list(range(1, 7)) and all(a[s] == b[s] for s in a), (a, b)
 
 
 def test_max_unreadable_skips_and_counts(tiny_dataset, tmp_path):
