@@ -333,3 +333,22 @@ def test_a_sweep_stops_after_the_cell_at_hand_with_status_75(tmp_path, monkeypat
     assert len(trained) == 1 and (tmp_path / "A" / "seed_0" / "cell.json").exists()
     assert not (tmp_path / "A" / "seed_1").exists()
     assert signal.getsignal(signal.SIGTERM) == before
+
+
+def test_more_unreadable_files_than_allowed_is_one_line_with_a_checkpoint(tiny_dataset, tmp_path):
+    root, path = _broken_copy(tiny_dataset, tmp_path, "truncated_png")
+    with pytest.raises(train.DataError) as err:
+        _train_real(tmp_path / "run", root, 6, **{"data.max_unreadable": 0})
+    assert path in str(err.value)
+    # data.max_unreadable=1 with two broken files: the second is one too many.
+    import json
+
+    with open(os.path.join(root, "split.json")) as f:
+        entries = json.load(f)["train"]
+    first = entries[int(np.random.default_rng([0, 0, 11]).permutation(len(entries))[0])]
+    with open(os.path.join(root, first["rgb_name"]), "wb") as f:
+        f.write(b"not a png")
+    with pytest.raises(train.DataError) as err:
+        _train_real(tmp_path / "run2", root, 6, **{"data.max_unreadable": 1})
+    msg = str(err.value)
+    assert "\n" not in msg and msg.startswith("2 unreadable training files, more than config.data.max_unreadable=1"), msg

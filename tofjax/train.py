@@ -255,6 +255,12 @@ def _training_loop(state, p_step, data_it, *, config, mesh, manager, steps_per_e
         position = data_it.get_state() if hasattr(data_it, "get_state") else None
         try:
             host = next(data_it)
+            if "unreadable" in host:  # counted by the loader (data.max_unreadable), not a model input
+                host = dict(host)
+                unreadable.update(int(r) for r in np.ravel(host.pop("unreadable")) if r >= 0)
+                if len(unreadable) > max_unreadable:
+                    raise DataError(f"{len(unreadable)} unreadable training files, more than "
+                                    f"config.data.max_unreadable={max_unreadable} (each is named in the log above)")
         except DataError as e:
             where = f"{e} (the batch of training step {done + 1})"
             if done > start and not saved and position is not None:
@@ -264,12 +270,6 @@ def _training_loop(state, p_step, data_it, *, config, mesh, manager, steps_per_e
             elif done > 0:
                 where += f"; the last checkpoint is step {manager.latest_step()}"
             raise DataError(where) from None
-        if "unreadable" in host:  # counted by the loader (data.max_unreadable), not a model input
-            host = dict(host)
-            unreadable.update(int(r) for r in np.ravel(host.pop("unreadable")) if r >= 0)
-            if len(unreadable) > max_unreadable:
-                raise DataError(f"{len(unreadable)} unreadable training files by step {done + 1}, more than "
-                                f"config.data.max_unreadable={max_unreadable} (each is named in the log above)")
         return parallel.shard_batch(host, mesh)
 
     # No host round trip per step: steps are dispatched asynchronously, the next batch is
