@@ -163,6 +163,18 @@ def test_sigterm_two_processes_stop_at_one_step_and_resume_bit_for_bit(tiny_data
     assert all(resumed[s] == two_process_straight[s] for s in resumed), (resumed, two_process_straight)
 
 
+def test_sigint_to_one_of_two_processes_stops_both_at_one_step(tiny_dataset, tmp_path):
+    # SIGINT is forwarded as SIGTERM to JAX's notifier, which tells the other process.
+    procs = _two(tmp_path, tiny_dataset, 12, extra=(("--sleep=0.2", "--signal_at=3", "--signal=SIGINT"),
+                                                    ("--sleep=0.2",)))
+    outs = _finish(procs)
+    assert [p.returncode for p in procs] == [75, 75], [o[-2000:] for o in outs]
+    lines = [o.strip().splitlines()[-1] for o in outs]
+    step = int(lines[0].split("stopped at step ")[1].split()[0])
+    assert lines == [STOPPED_LINE.format(step, "SIGINT"), STOPPED_LINE.format(step, "SIGTERM")], lines
+    assert checkpointing.make_manager(str(tmp_path)).latest_step() == step
+
+
 @pytest.mark.parametrize("victim", [1, 0], ids=["peer", "coordinator"])
 def test_lost_process_ends_the_other_and_a_restart_resumes(tiny_dataset, tmp_path, victim, two_process_straight):
     procs = _two(tmp_path, tiny_dataset, 12, extra=(("--sleep=0.3",), ("--sleep=0.3",)))
