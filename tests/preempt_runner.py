@@ -81,6 +81,9 @@ def main() -> int:
 
     if a.coordinator:
         parallel.initialize(a.coordinator, a.num_processes, a.process_id, peer_timeout_s=a.peer_timeout)
+        from tofjax import preemption
+
+        preemption.start_peer_watchdog(a.peer_timeout, "tofjax train")  # as `tofjax train` does
 
     @one_line_errors("tofjax train")
     def run(_argv):

@@ -191,11 +191,16 @@ def test_lost_process_ends_the_other_and_a_restart_resumes(tiny_dataset, tmp_pat
     _finish([procs[victim]])
     # Bounded by --peer_timeout=10 (+ gloo's 30 s where a collective waits): well under a minute.
     assert survivor.returncode != 0 and took < 60, (took, out[-2000:])
-    ours = f"tofjax train: error: process {1 - victim} of 2 lost a peer process at step"
+    # tofjax's line (the failing collective, or the watchdog at half --peer_timeout), else, for a
+    # lost coordinator, JAX's own (the survivor's connection to the service closes at once).
+    ours = [f"tofjax train: error: process {1 - victim} of 2 lost process {victim}",
+            f"tofjax train: error: process {1 - victim} of 2 lost a peer process",
+            f"tofjax train: error: process {1 - victim} of 2 lost the coordinator"]
     jax_own = "Terminating process because the JAX distributed service detected fatal errors"
-    assert ours in out or jax_own in out, out[-3000:]
-    if ours in out:
-        assert survivor.returncode == preemption.PEER_LOST_STATUS
+    if victim == 1:
+        assert any(o in out for o in ours) and survivor.returncode == preemption.PEER_LOST_STATUS, out[-3000:]
+    else:
+        assert any(o in out for o in ours) or jax_own in out, out[-3000:]
     print(f"victim {victim}: the survivor ended after {took:.1f} s with status {survivor.returncode}")
     last = checkpointing.make_manager(str(tmp_path)).latest_step()
     assert last is not None and last >= 4

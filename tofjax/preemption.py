@@ -18,12 +18,13 @@ command and the run resumes bit for bit.
 The flag below is the only global mutable state a signal handler needs; `stop_signals` restores
 the previous handlers when the outermost run ends.
 
-A lost peer (a process killed, a machine gone): the collective that waits for it fails (gloo
-at once when the connection closes, else after its 30 s timeout) and the loop raises
-`PeerLost`, which the command line prints as one line before it ends the process at once with
+A lost peer (a process killed, a machine gone): a collective that waits for it fails (gloo at
+once when the connection closes, else after its 30 s timeout) and the loop raises `PeerLost`,
+which the command line prints as one line before it ends the process at once with
 PEER_LOST_STATUS (an ordinary exit would wait at jax.distributed's shutdown barrier for the
-peer that is gone). Where JAX's coordination service sees the loss first (no heartbeat for
-`--peer_timeout` seconds, or the coordinator's connection closed), JAX itself ends the process
+peer that is gone). Outside collectives `start_peer_watchdog` says so after half of
+`--peer_timeout`. Where JAX's coordination service sees the loss first (no heartbeat for the
+full `--peer_timeout`, or the coordinator's connection closed), JAX itself ends the process
 ("Terminating process because the JAX distributed service detected fatal errors", SIGABRT).
 """
 
@@ -34,6 +35,7 @@ import os
 import re
 import signal
 import threading
+import time
 
 from tofjax.errors import TofjaxError
 
@@ -169,6 +171,66 @@ def peer_lost(error: BaseException, step: int, latest_checkpoint: int | None) ->
               else "there is no checkpoint yet")
     return PeerLost(f"process {jax.process_index()} of {jax.process_count()} lost a peer process at step "
                     f"{step} ({detail}); {resume}; restart every process with the same command to resume")
+
+
+def start_peer_watchdog(peer_timeout_s: float, prog: str = "tofjax") -> threading.Thread | None:
+    """Several processes: a daemon thread that ends this process with one line and
+    PEER_LOST_STATUS when another process has not advanced its heartbeat for peer_timeout_s / 2
+    seconds, or the coordination service cannot be reached (returns it; None in one process).
+
+    Each process bumps a counter under tofjax/heartbeat/<i> in the coordination service every
+    second and watches the others' (by the local clock, so machines' clocks need not agree).
+    Half the timeout: JAX's own heartbeat check (the full --peer_timeout) would otherwise end the
+    survivors first, with its stack trace instead of a line naming the lost process. Stopped at
+    exit, before jax.distributed shuts down.
+    """
+    import atexit
+
+    from jax._src import distributed
+
+    client = distributed.global_state.client
+    if client is None or not _multiprocess():
+        return None
+    import jax
+
+    me, n = jax.process_index(), jax.process_count()
+    limit = max(float(peer_timeout_s) / 2, 1.0)
+    stop = threading.Event()
+    atexit.register(stop.set)  # after jax's own atexit handler in registration, so it runs before
+
+    def watch():
+        beat, seen = 0, {p: (None, time.monotonic()) for p in range(n) if p != me}
+        while not stop.wait(1.0):
+            beat += 1
+            try:
+                client.key_value_set(f"tofjax/heartbeat/{me}", str(beat), allow_overwrite=True)
+            except Exception as e:  # the service (process 0) is gone
+                if stop.is_set():
+                    return
+                _lost(prog, f"process {me} of {n} lost the coordinator (process 0: "
+                            f"{next(iter(str(e).splitlines()), type(e).__name__)[:120]})")
+            now = time.monotonic()
+            for p, (value, since) in seen.items():
+                try:
+                    current = client.key_value_try_get(f"tofjax/heartbeat/{p}")
+                except Exception:  # not written yet
+                    current = value
+                if current != value:
+                    seen[p] = (current, now)
+                elif now - since > limit and not stop.is_set():
+                    _lost(prog, f"process {me} of {n} lost process {p} (no heartbeat for {now - since:.0f} s)")
+
+    thread = threading.Thread(target=watch, name="tofjax-peer-watchdog", daemon=True)
+    thread.start()
+    return thread
+
+
+def _lost(prog: str, what: str) -> None:
+    import sys
+
+    print(f"{prog}: error: {what}; restart every process with the same command to resume from the last "
+          "complete checkpoint", file=sys.stderr, flush=True)
+    exit_now(PEER_LOST_STATUS)
 
 
 def exit_now(status: int) -> None:

@@ -37,7 +37,9 @@ def main(argv: list[str]) -> int:
     require(fv, "workdir")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     distributed.initialize(fv)
-    from tofjax import train
+    from tofjax import preemption, train
+
+    preemption.start_peer_watchdog(fv.peer_timeout, "tofjax train")  # several processes only
 
     config = fv.config
     train.train_and_evaluate(config, fv.workdir, progress=fv.progress,
