@@ -13,8 +13,8 @@ PACKAGE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 # Lowest first. A module belongs to the first layer with a prefix of its name.
 LAYERS = [
     # 0: building blocks without a model or a dataset
-    ("tofjax.errors", "tofjax.cpu_flags", "tofjax.logging_utils", "tofjax.parallel", "tofjax.ops", "tofjax.losses",
-     "tofjax.metrics", "tofjax.baselines"),
+    ("tofjax.errors", "tofjax.cpu_flags", "tofjax.logging_utils", "tofjax.parallel", "tofjax.preemption", "tofjax.ops",
+     "tofjax.losses", "tofjax.metrics", "tofjax.baselines"),
     # 1: the network, and the data it reads
     ("tofjax.models", "tofjax.flops", "tofjax.data"),
     # 2: what is built on the data and the network's variables

@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -73,6 +74,42 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
     with open(workdir / "results.json") as f:
         again = json.load(f)
     assert again["rows"] == results["rows"]
+
+    # Two local workers (submitit) share a fresh workdir: every cell runs exactly once, in one of
+    # them, and the tables are the one-process run's.
+    shared = tmp_path / "two_workers"
+    two = _sweep(shared, tiny_dataset, cache, "--config.launcher=local", "--config.workers=2")
+    assert two.returncode == 0, two.stderr[-3000:]
+    assert "2 local worker(s) started" in two.stdout
+    for row in ("A", "B"):
+        for seed in (0, 1):
+            cell = shared / row / f"seed_{seed}"
+            assert len(json.loads((cell / "sweep_train_time.json").read_text())["provenance"]) == 1
+            assert not (cell / "cell.lock").exists()
+    logs = "".join(p.read_text() for p in (shared / "_workers").glob("*_log.out"))
+    assert sum(line.count(": trained ") for line in logs.splitlines()) == 4  # each cell trained once
+    with open(shared / "results.json") as f:
+        shared_results = json.load(f)
+    assert [r["protocols"] for r in shared_results["rows"]] == [r["protocols"] for r in results["rows"]]
+
+    # A worker killed mid-cell leaves a checkpoint and a lock nobody touches any more: a rerun
+    # takes the stale lock over and finishes the cell from its checkpoint; a live lock is left alone.
+    lost = tmp_path / "lost_worker"
+    one = ("--config.rows=A", "--config.seeds=0")
+    assert _sweep(lost, tiny_dataset, cache, *one, "--config.train.num_train_steps=1").returncode == 0
+    cell = lost / "A" / "seed_0"
+    (cell / "cell.json").unlink()  # killed before it finished: step 1 of 2 saved, no cell.json
+    (cell / "cell.lock").write_text('{"owner": "a live worker"}')
+    live = _sweep(lost, tiny_dataset, cache, *one)
+    assert live.returncode == 0 and "in the hands of another worker (a live worker), skipped" in live.stdout
+    assert not (cell / "cell.json").exists()
+    old = time.time() - 3600
+    os.utime(cell / "cell.lock", (old, old))  # its owner stopped beating an hour ago
+    rerun = _sweep(lost, tiny_dataset, cache, *one)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert "trained" in rerun.stdout and (cell / "cell.json").exists() and not (cell / "cell.lock").exists()
+    steps = [json.loads(line)["step"] for line in (cell / "train.jsonl").read_text().splitlines()]
+    assert steps == [1, 2]  # step 1 from before, step 2 resumed from its checkpoint
 
 
 def test_sweep_config_errors_are_one_line(tmp_path, capsys):

@@ -161,7 +161,7 @@ def finished_cell(workdir: str, config, protocols) -> dict | None:
 
 
 def _write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
+    tmp = f"{path}.tmp{os.getpid()}"  # per process: workers may write the same file
     with open(tmp, "w", encoding="utf-8") as f:
         json.dump(obj, f, indent=1, sort_keys=True)
     os.replace(tmp, path)
@@ -235,11 +235,18 @@ def check_inputs(config, rows) -> None:
 
 def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[[str], None] | None = None,
               progress: bool = False, command: str = "",
-              prepare_data: Callable[[ml_collections.ConfigDict], None] | None = None) -> dict:
+              prepare_data: Callable[[ml_collections.ConfigDict], None] | None = None,
+              collect_only: bool = False) -> dict:
     """Run every cell not finished yet (module doc) and write the results. Returns results.json's
-    content. say: where the progress lines go (default: stdout); command: recorded in the results;
-    prepare_data(config): called once the sweep config is known to be valid, before its inputs
-    are checked (the CLI writes a missing dataset there).
+    content, or {"missing": [...]} while other workers still hold cells. say: where the progress
+    lines go (default: stdout); command: recorded in the results; prepare_data(config): called
+    once the sweep config is known to be valid, before its inputs are checked (the CLI writes a
+    missing dataset there). collect_only: train nothing, write the tables from the finished
+    cells (a ConfigError naming the missing ones otherwise).
+
+    Workers: each cell is claimed before it is worked on (tofjax.studies.claims), so any number
+    of processes may run the same sweep over one workdir; config.launcher "local" / "slurm"
+    starts config.workers of them through submitit and collects the tables when they are done.
 
     SIGTERM / SIGINT: a cell in training stops at its next step with a checkpoint (its run's
     preemption.Stopped ends the sweep); one that arrives between trainings stops the sweep
@@ -247,12 +254,91 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[
     """
     from tofjax import preemption
 
+    launcher = config.get("launcher", "none")
+    if launcher not in LAUNCHERS:
+        raise ConfigError(f"config.launcher={launcher!r}: use one of {', '.join(LAUNCHERS)}")
+    if launcher != "none" and not collect_only:
+        return launch_workers(config, workdir, say=say, command=command, prepare_data=prepare_data)
     with preemption.stop_signals():
         return _run_sweep(config, workdir, say=say, progress=progress, command=command,
-                          prepare_data=prepare_data)
+                          prepare_data=prepare_data, collect_only=collect_only)
 
 
-def _run_sweep(config, workdir: str, *, say, progress: bool, command: str, prepare_data) -> dict:
+LAUNCHERS = ("none", "local", "slurm")
+WORKERS_FOLDER = "_workers"
+
+
+def launch_workers(config, workdir: str, *, say=None, command: str = "", prepare_data=None) -> dict:
+    """config.workers jobs running this sweep (launcher "none") over `workdir`, through submitit:
+    local processes ("local") or SLURM jobs ("slurm", config.slurm's fields); waits for them,
+    then writes the tables from the cells. Job logs: WORKDIR/_workers/. A worker's error is
+    raised here (one line)."""
+    import submitit
+
+    say = say or (lambda line: print(line, flush=True))
+    n = int(config.get("workers", 1))
+    if n < 1:
+        raise ConfigError(f"config.workers={n}: must be >= 1")
+    for r in row_names(config):
+        protocols_of(config, r)
+    external_rows(config)
+    if prepare_data is not None:  # once, before any worker starts
+        prepare_data(config)
+    check_inputs(config, row_names(config))
+    os.makedirs(workdir, exist_ok=True)
+    worker_config = ml_collections.ConfigDict(config.to_dict())
+    worker_config.launcher = "none"
+    _share_compilation_cache()
+    folder = os.path.join(workdir, WORKERS_FOLDER)
+    executor = submitit.AutoExecutor(folder=folder, cluster="local" if config.launcher == "local" else "slurm")
+    sl = config.get("slurm", ml_collections.ConfigDict())
+    params = {"timeout_min": int(sl.get("timeout_min", 24 * 60)), "name": f"tofjax-sweep-{config.name}"}
+    if config.launcher == "slurm":
+        params.update(slurm_partition=sl.get("partition") or None, cpus_per_task=int(sl.get("cpus_per_task", 2)),
+                      mem_gb=float(sl.get("mem_gb", 24)), gpus_per_node=int(sl.get("gpus_per_node", 0)),
+                      nodes=int(sl.get("nodes", 1)), tasks_per_node=int(sl.get("tasks_per_node", 1)),
+                      slurm_additional_parameters=dict(sl.get("additional_parameters", {}) or {}))
+        params = {k: v for k, v in params.items() if v is not None}
+    executor.update_parameters(**params)
+    jobs = [executor.submit(_worker, worker_config.to_json_best_effort(), os.path.abspath(workdir))
+            for _ in range(n)]
+    say(f"tofjax sweep: {n} {config.launcher} worker(s) started ({', '.join(str(j.job_id) for j in jobs)}); "
+        f"logs in {folder}")
+    for job in jobs:
+        try:
+            job.result()
+        except Exception as exc:  # submitit's FailedJobError carries the worker's traceback
+            last = [ln for ln in str(exc).strip().splitlines() if ln.strip()][-1:] or [type(exc).__name__]
+            raise ConfigError(f"sweep worker {job.job_id} failed: {last[0][:300]} (log: {folder})") from None
+    return _run_sweep(config, workdir, say=say, progress=False, command=command, prepare_data=None,
+                      collect_only=True)
+
+
+def _worker(config_json: str, workdir: str) -> dict:
+    """One worker of launch_workers: the sweep's cells it can claim, then the tables if it
+    finished last. Returns {"missing": [...]} or {"done": n}."""
+    from tofjax import cpu_flags, preemption
+
+    cpu_flags.apply()
+    config = ml_collections.ConfigDict(json.loads(config_json))
+    with preemption.stop_signals():
+        out = _run_sweep(config, workdir, say=None, progress=False, command="(worker)", prepare_data=None,
+                         collect_only=False)
+    return {"missing": out["missing"]} if "missing" in out else {"done": len(out.get("cells", []))}
+
+
+def _share_compilation_cache() -> None:
+    """Workers inherit the environment: pass JAX's persistent cache on to them."""
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = jax.config.jax_compilation_cache_dir
+
+
+def _run_sweep(config, workdir: str, *, say, progress: bool, command: str, prepare_data,
+               collect_only: bool = False) -> dict:
     from tofjax import preemption
 
     from tofjax.studies.provenance import provenance
@@ -267,8 +353,9 @@ def _run_sweep(config, workdir: str, *, say, progress: bool, command: str, prepa
     external_rows(config)  # and unreadable external result files
     if prepare_data is not None:
         prepare_data(config)
-    check_inputs(config, rows)
-    os.makedirs(workdir, exist_ok=True)
+    if not collect_only:  # collecting reads cell.json files only
+        check_inputs(config, rows)
+        os.makedirs(workdir, exist_ok=True)
     cells = [(r, s) for r in rows for s in seeds]
     n = len(cells)
     t0 = time.perf_counter()
@@ -283,6 +370,75 @@ def _run_sweep(config, workdir: str, *, say, progress: bool, command: str, prepa
         say(f"tofjax sweep: [{index[cell]}/{n}] row {cell[0]} seed {cell[1]}: {text}; "
             f"elapsed {_hms(elapsed)}, ETA {_hms(eta) if eta is not None else '?'}")
 
+    if collect_only:
+        for row in rows:
+            for s in seeds:
+                done = finished_cell(cell_workdir(workdir, row, s), cell_config(config, row, s), protocols_of(config, row))
+                if done is not None:
+                    results[(row, s)] = done
+        missing = [f"{r}/seed_{s}" for r, s in cells if (r, s) not in results]
+        if missing:
+            raise ConfigError(f"{workdir}: {len(missing)} of {n} cells are not finished ({', '.join(missing)}); "
+                              "run the sweep (without --collect) to work on them")
+        return _write_summary(config, workdir, rows, seeds, results, command, say, t0)
+    with _Claims(config, workdir) as held:
+        _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, progress, provenance,
+                       preemption, index, n)
+    # Cells other workers finished meanwhile count too: the worker that finishes last writes the tables.
+    for row in rows:
+        for s in seeds:
+            if (row, s) not in results:
+                done = finished_cell(cell_workdir(workdir, row, s), cell_config(config, row, s), protocols_of(config, row))
+                if done is not None:
+                    results[(row, s)] = done
+    missing = [(r, s) for r, s in cells if (r, s) not in results]
+    if missing:
+        say(f"tofjax sweep: {len(missing)} of {n} cells are being worked on by other workers "
+            f"({', '.join(f'{r}/seed_{s}' for r, s in missing)}); the last worker to finish writes the "
+            "tables, or run this command again with --collect")
+        return {"missing": [f"{r}/seed_{s}" for r, s in missing]}
+    return _write_summary(config, workdir, rows, seeds, results, command, say, t0)
+
+
+class _Claims:
+    """The cell claims this process holds (tofjax.studies.claims); all released on exit."""
+
+    def __init__(self, config, workdir: str):
+        self.workdir = workdir
+        self.stale = float(config.get("stale_lock_seconds", 120.0))
+        self.beat = float(config.get("heartbeat_seconds", 10.0))
+        self.held: dict = {}
+
+    def take(self, cell) -> bool:
+        from tofjax.studies import claims
+
+        if cell in self.held:
+            return True
+        c = claims.claim(cell_workdir(self.workdir, *cell), stale_after_s=self.stale, heartbeat_s=self.beat)
+        if c is not None:
+            self.held[cell] = c
+        return c is not None
+
+    def give(self, cell) -> None:
+        c = self.held.pop(cell, None)
+        if c is not None:
+            c.release()
+
+    def holder(self, cell) -> str | None:
+        from tofjax.studies import claims
+
+        return claims.holder(cell_workdir(self.workdir, *cell), stale_after_s=self.stale)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        for cell in list(self.held):
+            self.give(cell)
+
+
+def _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, progress, provenance,
+                   preemption, index, n) -> None:
     for row in rows:
         protocols = protocols_of(config, row)
         todo = []
@@ -294,16 +450,32 @@ def _run_sweep(config, workdir: str, *, say, progress: bool, command: str, prepa
                 line((row, s), "finished before, skipped")
             else:
                 todo.append(s)
-        # Training: alone, or in groups of k seeds side by side.
+        # Training: alone, or in groups of k seeds side by side. A group is trained only when
+        # every cell of it could be claimed.
         total = total_steps(cell_config(config, row, seeds[0])) if todo else 0
         untrained = [s for s in todo if trained_step(cell_workdir(workdir, row, s)) != total]
+        elsewhere = set()  # seeds of groups another worker holds a cell of
         if k > 1:
             for g in range(0, len(untrained), k):
                 group = untrained[g:g + k]
-                _train_group(config, workdir, row, group, progress)
+                if all(held.take((row, s)) for s in group):
+                    _train_group(config, workdir, row, group, progress)
+                else:
+                    for s in group:
+                        held.give((row, s))
+                    elsewhere.update(group)
         for s in todo:
             cell = (row, s)
             cfg, wd = cell_config(config, row, s), cell_workdir(workdir, row, s)
+            if s in elsewhere or not held.take(cell):
+                line(cell, f"in the hands of another worker ({held.holder(cell) or 'just released'}), skipped")
+                continue
+            done = finished_cell(wd, cfg, protocols)  # finished by another worker meanwhile
+            if done is not None:
+                results[cell] = done
+                held.give(cell)
+                line(cell, "finished by another worker")
+                continue
             start = time.perf_counter()
             if k == 1 and s in untrained:
                 train_cell(cfg, wd, progress)
@@ -333,15 +505,21 @@ def _run_sweep(config, workdir: str, *, say, progress: bool, command: str, prepa
             what = (f"trained side by side with seeds {timing.get('group')} ({timing.get('seconds', 0):.0f} s "
                     "per seed)" if side else
                     f"trained {timing.get('seconds', 0):.0f} s" if s in untrained else "already trained")
+            held.give(cell)
             line(cell, f"{what}, evaluated {evaluated:.0f} s")
             if preemption.requested():
                 raise preemption.Stopped(None, preemption.requested(),
                                          where=f"after cell [{index[cell]}/{n}] (row {row} seed {s})")
+
+
+def _write_summary(config, workdir, rows, seeds, results, command, say, t0) -> dict:
+    from tofjax.studies.provenance import provenance
+
     summary = summarize(config, workdir, rows, seeds, results)
     summary["command"] = command
     summary["provenance"] = provenance()
     write_results(workdir, summary)
-    say(f"tofjax sweep: {n} cells; results in {os.path.join(workdir, 'results.md')} "
+    say(f"tofjax sweep: {len(rows) * len(seeds)} cells; results in {os.path.join(workdir, 'results.md')} "
         f"(+ .json, .csv, .png); {_hms(time.perf_counter() - t0)} this run")
     return summary
 
@@ -954,10 +1132,16 @@ def bar_chart(path: str, summary: dict) -> None:
 
 
 def write_results(workdir: str, summary: dict) -> dict:
+    """results.{json,csv,md,png}, each written aside and renamed into place (two workers
+    finishing together never leave a half-written file)."""
     paths = {ext: os.path.join(workdir, f"results.{ext}") for ext in ("json", "csv", "md", "png")}
     _write_json(paths["json"], summary)
-    write_csv(paths["csv"], summary)
-    with open(paths["md"], "w", encoding="utf-8") as f:
+    tag = f".tmp{os.getpid()}"
+    write_csv(paths["csv"] + tag, summary)
+    with open(paths["md"] + tag, "w", encoding="utf-8") as f:
         f.write(markdown(summary) + "\n")
-    bar_chart(paths["png"], summary)
+    bar_chart(paths["png"] + tag + ".png", summary)
+    os.replace(paths["csv"] + tag, paths["csv"])
+    os.replace(paths["md"] + tag, paths["md"])
+    os.replace(paths["png"] + tag + ".png", paths["png"])
     return paths

@@ -26,6 +26,8 @@ def _define(fv):
     flags.DEFINE_string("workdir", None, "sweep folder: one run folder per cell, and the results", flag_values=fv)
     flags.DEFINE_bool("progress", False, "a progress bar per training and evaluation (the per-cell lines always show)",
                       flag_values=fv)
+    flags.DEFINE_bool("collect", False, "train nothing: write the tables from the finished cells (an error "
+                      "naming the unfinished ones)", flag_values=fv)
 
 
 @one_line_errors("tofjax sweep")
@@ -37,7 +39,7 @@ def main(argv: list[str]) -> int:
 
     command = shlex.join(["tofjax", "sweep", *argv])
     sweep.run_sweep(fv.config, fv.workdir, progress=fv.progress, command=command,
-                    prepare_data=make_missing_data)
+                    prepare_data=None if fv.collect else make_missing_data, collect_only=fv.collect)
     return 0
 
 

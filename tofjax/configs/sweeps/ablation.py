@@ -29,6 +29,17 @@ def get_config():
     # first seed's data order, so the spread over seeds no longer includes the data order.
     c.seeds_in_parallel = 1
     c.reference_row = "A"  # the table's differences are to this row
+    # Who runs the cells. "none": this process (any number of processes may run the same command
+    # over one workdir: each cell is claimed first, tofjax.studies.claims). "local" / "slurm":
+    # `workers` jobs through submitit (local processes, or SLURM jobs with the fields of `slurm`),
+    # then the tables. A rerun starts only what is neither finished nor held by a live worker.
+    c.launcher = "none"
+    c.workers = 1
+    c.stale_lock_seconds = 120.0  # a cell lock untouched this long belongs to a stopped worker
+    c.heartbeat_seconds = 10.0
+    c.slurm = ml_collections.ConfigDict(dict(
+        partition="", timeout_min=24 * 60, cpus_per_task=2, mem_gb=24.0, gpus_per_node=0, nodes=1,
+        tasks_per_node=1, additional_parameters={}))  # additional: any other sbatch option, e.g. {"account": "x"}
     # Protocols of tofjax.evaluate.PROTOCOLS scored for every row, and the SLAM table's for slam_rows
     # (shi_tomasi / no_ba need the maps of `make-data --slam_variants shi_tomasi,no_ba`).
     c.protocols = "tof_visual,tof"
