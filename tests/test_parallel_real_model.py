@@ -23,6 +23,11 @@ assert jax.device_count() == 4
 config = load_config("laser_tof")
 config.data.height, config.data.width, config.data.num_points = 32, 48, 64
 config.batch_size = 4
+# Scaled point features: with the raw pixel offsets the first kNN has float32 ties (README,
+# "Parity") that the two summation orders of the stem's BatchNorm break differently (6 of 5120
+# neighbour indices here), and the reference init carries such swaps to the loss (3e-4). This test
+# is about the data-parallel step, not about ties.
+config.model.point_features = "scaled"
 model = train.build_model(config)
 # On the host: the step donates its state, which may alias the arrays it was put from.
 init = jax.device_get(train.create_train_state(jax.random.PRNGKey(0), config, model, 10))
