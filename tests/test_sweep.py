@@ -148,10 +148,12 @@ def test_a_missing_dataset_is_written_from_the_sweep_config(tmp_path):
 def test_paper_numbers_are_packaged_or_read_from_a_tables_file(shared_dir, tmp_path, capsys):
     from tofjax import sweep
 
+    from tofjax.studies import paper
+
     cfg = load_config("sweeps/ablation")
-    assert sweep.paper_tables(cfg) == sweep.paper_tables(load_config("sweeps/ablation"))
+    assert cfg.paper_tables == "" and sweep.paper_tables(cfg) == paper.tables()  # the packaged numbers
     cfg.paper_tables = str(shared_dir / "reference" / "PAPER_TABLES.md")
-    assert sweep.paper_tables(cfg) == sweep.paper_tables(load_config("sweeps/ablation"))
+    assert sweep.paper_tables(cfg) == paper.tables()
     cfg.paper_tables = str(tmp_path / "none.md")
     assert sweep.paper_tables(cfg) == {} and "not found" in capsys.readouterr().err
     cfg.paper_tables = ""

@@ -145,13 +145,17 @@ def data_source_kwargs(config) -> dict:
             "max_depth": float(d.get("max_depth", config.model.max_depth))}
 
 
-def num_train_samples(config) -> int:
-    """Size of the training split, from the data package (needed for epoch-based schedules)."""
+def num_split_samples(config, split: str) -> int:
+    """Size of a split of config.data.root, from the data package."""
     from tofjax.data.pipeline import num_samples
 
     source = {k: v for k, v in data_source_kwargs(config).items() if k != "max_depth"}  # a loader setting
-    return num_samples(config.data.root, config.data.train_split, input_mode=config.data.input_mode,
-                       seed=config.seed, **source)
+    return num_samples(config.data.root, split, input_mode=config.data.input_mode, seed=config.seed, **source)
+
+
+def num_train_samples(config) -> int:
+    """Size of the training split (needed for epoch-based schedules)."""
+    return num_split_samples(config, config.data.train_split)
 
 
 def resolve_steps_per_epoch(config) -> int:

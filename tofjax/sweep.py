@@ -74,14 +74,6 @@ def seed_list(config) -> list[int]:
     return seeds
 
 
-def _split_size(config, split: str) -> int:
-    from tofjax.builders import data_source_kwargs
-    from tofjax.data.pipeline import num_samples
-
-    source = {k: v for k, v in data_source_kwargs(config).items() if k != "max_depth"}
-    return num_samples(config.data.root, split, input_mode=config.data.input_mode, seed=config.seed, **source)
-
-
 def validation_protocols(config) -> list[str]:
     """The protocols scored on the validation split: config.protocols (every row's)."""
     return parse_list(config.protocols, "protocols")
@@ -279,13 +271,7 @@ def launch_workers(config, workdir: str, *, say=None, command: str = "", prepare
     n = int(config.get("workers", 1))
     if n < 1:
         raise ConfigError(f"config.workers={n}: must be >= 1")
-    for r in row_names(config):
-        protocols_of(config, r)
-    external_rows(config)
-    if prepare_data is not None:  # once, before any worker starts
-        prepare_data(config)
-    check_inputs(config, row_names(config))
-    os.makedirs(workdir, exist_ok=True)
+    _check_and_prepare(config, workdir, prepare_data)  # once, before any worker starts
     worker_config = ml_collections.ConfigDict(config.to_dict())
     worker_config.launcher = "none"
     _share_compilation_cache()
@@ -337,25 +323,41 @@ def _share_compilation_cache() -> None:
         os.environ["JAX_COMPILATION_CACHE_DIR"] = jax.config.jax_compilation_cache_dir
 
 
+def _check_and_prepare(config, workdir: str, prepare_data, collect_only: bool = False) -> None:
+    """Every config error before anything is written: rows, seeds, protocols, external result
+    files; then prepare_data(config) (the CLI writes a missing dataset), and, unless only
+    collecting (which reads cell.json files alone), the inputs and the workdir."""
+    rows = row_names(config)
+    seed_list(config)
+    for r in rows:
+        protocols_of(config, r)
+    external_rows(config)
+    if prepare_data is not None:
+        prepare_data(config)
+    if not collect_only:
+        check_inputs(config, rows)
+        os.makedirs(workdir, exist_ok=True)
+
+
+def _collect_finished(config, workdir: str, rows, seeds, results: dict) -> None:
+    """Add to `results` the cells finished so far (by this worker or any other)."""
+    for row in rows:
+        for s in seeds:
+            if (row, s) not in results:
+                done = finished_cell(cell_workdir(workdir, row, s), cell_config(config, row, s),
+                                     protocols_of(config, row))
+                if done is not None:
+                    results[(row, s)] = done
+
+
 def _run_sweep(config, workdir: str, *, say, progress: bool, command: str, prepare_data,
                collect_only: bool = False) -> dict:
-    from tofjax import preemption
-
-    from tofjax.studies.provenance import provenance
-
     say = say or (lambda line: print(line, flush=True))
-    rows, seeds = row_names(config), seed_list(config)
     k = int(config.seeds_in_parallel)
     if k < 1:
         raise ConfigError(f"config.seeds_in_parallel={k}: must be >= 1")
-    for r in rows:
-        protocols_of(config, r)  # unknown protocols: an error before anything is written
-    external_rows(config)  # and unreadable external result files
-    if prepare_data is not None:
-        prepare_data(config)
-    if not collect_only:  # collecting reads cell.json files only
-        check_inputs(config, rows)
-        os.makedirs(workdir, exist_ok=True)
+    _check_and_prepare(config, workdir, prepare_data, collect_only)
+    rows, seeds = row_names(config), seed_list(config)
     cells = [(r, s) for r in rows for s in seeds]
     n = len(cells)
     t0 = time.perf_counter()
@@ -371,26 +373,16 @@ def _run_sweep(config, workdir: str, *, say, progress: bool, command: str, prepa
             f"elapsed {_hms(elapsed)}, ETA {_hms(eta) if eta is not None else '?'}")
 
     if collect_only:
-        for row in rows:
-            for s in seeds:
-                done = finished_cell(cell_workdir(workdir, row, s), cell_config(config, row, s), protocols_of(config, row))
-                if done is not None:
-                    results[(row, s)] = done
+        _collect_finished(config, workdir, rows, seeds, results)
         missing = [f"{r}/seed_{s}" for r, s in cells if (r, s) not in results]
         if missing:
             raise ConfigError(f"{workdir}: {len(missing)} of {n} cells are not finished ({', '.join(missing)}); "
                               "run the sweep (without --collect) to work on them")
         return _write_summary(config, workdir, rows, seeds, results, command, say, t0)
     with _Claims(config, workdir) as held:
-        _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, progress, provenance,
-                       preemption, index, n)
+        _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, progress, index, n)
     # Cells other workers finished meanwhile count too: the worker that finishes last writes the tables.
-    for row in rows:
-        for s in seeds:
-            if (row, s) not in results:
-                done = finished_cell(cell_workdir(workdir, row, s), cell_config(config, row, s), protocols_of(config, row))
-                if done is not None:
-                    results[(row, s)] = done
+    _collect_finished(config, workdir, rows, seeds, results)
     missing = [(r, s) for r, s in cells if (r, s) not in results]
     if missing:
         say(f"tofjax sweep: {len(missing)} of {n} cells are being worked on by other workers "
@@ -437,8 +429,11 @@ class _Claims:
             self.give(cell)
 
 
-def _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, progress, provenance,
-                   preemption, index, n) -> None:
+def _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, progress, index, n) -> None:
+    """Train and score every cell of `rows` x `seeds` this worker can claim (`held`), in order."""
+    from tofjax import builders, preemption
+    from tofjax.studies.provenance import provenance
+
     for row in rows:
         protocols = protocols_of(config, row)
         todo = []
@@ -484,7 +479,7 @@ def _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, pr
             # once per cell and chooses nothing (the final checkpoint, no selection).
             t_val = time.perf_counter()
             validation = (evaluate_cell(wd, cfg, validation_protocols(config), config, split=cfg.data.val_split)
-                          if _split_size(cfg, cfg.data.val_split) else {})  # a dataset without a val split
+                          if builders.num_split_samples(cfg, cfg.data.val_split) else {})  # a dataset without a val split
             validated = time.perf_counter() - t_val
             t_eval = time.perf_counter()
             scores = evaluate_cell(wd, cfg, protocols, config)
