@@ -324,7 +324,7 @@ def test_seeds_side_by_side_stop_and_resume_bit_for_bit(tmp_path):
 
 
 def test_a_sweep_stops_after_the_cell_at_hand_with_status_75(tmp_path, monkeypatch, capsys):
-    from tofjax import sweep
+    from tofjax import builders, sweep
     from tofjax.commands import sweep as sweep_cmd
 
     trained = []
@@ -338,7 +338,7 @@ def test_a_sweep_stops_after_the_cell_at_hand_with_status_75(tmp_path, monkeypat
     monkeypatch.setattr(sweep, "train_cell", train_cell)
     monkeypatch.setattr(sweep, "evaluate_cell", lambda *args, **kwargs: {})
     monkeypatch.setattr(sweep, "check_inputs", lambda *args: None)
-    monkeypatch.setattr(sweep, "_split_size", lambda *args: 0)
+    monkeypatch.setattr(builders, "num_split_samples", lambda *args: 0)
     before = signal.getsignal(signal.SIGTERM)
     config = os.path.join(REPO, "experiments", "configs", "sweeps", "ablation.py")
     rc = sweep_cmd.main(["--config", config, "--workdir", str(tmp_path), "--config.rows=A", "--config.seeds=0,1",
