@@ -176,3 +176,23 @@ def test_old_full_model_workdir_still_loads(tmp_path, state):
     b = checkpointing.upgrade_legacy_model_section(dict(_OLD_ROWS["B"]))
     checkpointing.check_compatible({"model": {**_row_config("E").model.to_dict(), **b}},
                                    _row_config("E"), "old B")
+
+
+def test_a_checkpoint_with_per_tensor_moments_resumes_with_them_flattened(tmp_path):
+    """Checkpoints written before the optimiser ran on the flat parameter vector still resume."""
+    import jax.flatten_util
+    import jax.numpy as jnp
+
+    cfg, model = tiny_config(), TinyNet()
+    fresh = train.create_train_state(jax.random.PRNGKey(0), cfg, model, 2)
+    legacy = fresh.replace(opt_state=jax.tree.map(lambda x: x + 0.5 if x.dtype == jnp.float32 else x,
+                                                  fresh.tx.init(fresh.params)))
+    manager = checkpointing.make_manager(str(tmp_path))
+    checkpointing.save(manager, 3, legacy, None, cfg)
+    manager.wait_until_finished()
+    target = train.abstract_train_state(cfg, model, 2, parallel.make_mesh())
+    got, step = checkpointing.restore(manager, 3, target)
+    assert step == 3 and jax.tree.structure(got.opt_state) == jax.tree.structure(target.opt_state)
+    for moment in ("mu", "nu"):
+        want = jax.flatten_util.ravel_pytree(getattr(legacy.opt_state[0], moment))[0]
+        assert np.array_equal(np.asarray(getattr(got.opt_state[0], moment)), np.asarray(want))

@@ -6,6 +6,8 @@ import subprocess
 import sys
 
 import jax
+import jax.flatten_util
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -63,6 +65,47 @@ def test_nonfinite_step_is_skipped_or_stops(tmp_path):
     assert [r["lr"] for r in rows] == pytest.approx([lr0, lr0])  # the rate applied, not step's
     with pytest.raises(train.NonFiniteError, match="step 1: non-finite"):
         _train(tmp_path / "stop", 2, records=records, on_nonfinite="stop")
+
+
+def test_flat_optimizer_steps_equal_optax_per_tensor():
+    """TrainState's AdamW on the flat parameter vector = optax's AdamW on the tree, per element, to
+    the 2 ulp (of the operands) by which XLA's vectorised and scalar loops may round (per-tensor
+    optax jitted and eager differ by as much)."""
+    import optax
+
+    rng = np.random.default_rng(0)
+    params = {"conv": {"kernel": rng.normal(size=(3, 3, 4, 8)).astype(np.float32),
+                       "bias": rng.normal(size=(8,)).astype(np.float32)},
+              "dense": {"kernel": rng.normal(size=(8, 5)).astype(np.float32)}, "scale": np.float32([1e-6])}
+    cfg = tiny_config()
+    tx = train.make_optimizer(cfg, 4)
+    state = train.TrainState.create(apply_fn=None, params=params, tx=tx)
+    assert jax.tree.structure(state.opt_state[0].mu) == jax.tree.structure(jnp.zeros(1))  # one vector
+    ref_params, ref_opt = params, tx.init(params)
+    flat = lambda tree: jax.flatten_util.ravel_pytree(tree)[0]  # noqa: E731
+    step_fn = jax.jit(lambda s, g: s.apply_gradients(grads=g))
+    for step in range(5):  # through the warm-up: the learning rate changes every step
+        grads = jax.tree.map(lambda p: rng.normal(size=p.shape).astype(np.float32) * 10.0 ** (step - 2), params)
+        # Both from the same state each step, so rounding differences cannot compound.
+        adam = ref_opt[0]._replace(mu=flat(ref_opt[0].mu), nu=flat(ref_opt[0].nu))
+        state = step_fn(state.replace(params=ref_params, opt_state=(adam,) + tuple(ref_opt[1:])), grads)
+        updates, ref_opt = jax.jit(tx.update)(grads, ref_opt, ref_params)
+        old, ref_params = ref_params, optax.apply_updates(ref_params, updates)
+        # p - lr * u rounds to half an ulp of its operands, not of a small (cancelled) result.
+        close = jax.tree.map(lambda a, b, p, u: bool(np.all(np.abs(np.asarray(a) - np.asarray(b))
+                                                            <= 2 * np.spacing(np.abs(p) + np.abs(np.asarray(u))))),
+                             state.params, ref_params, old, updates)
+        assert all(jax.tree.leaves(close)), (step, close)
+        assert _ulps(state.opt_state[0].mu, flat(ref_opt[0].mu)) <= 2, step
+        assert _ulps(state.opt_state[0].nu, flat(ref_opt[0].nu)) <= 2, step
+        assert int(state.opt_state[0].count) == int(ref_opt[0].count) == step + 1
+
+
+def _ulps(a, b) -> int:
+    """Largest distance in units of the last place between two float32 arrays of equal sign."""
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    assert (np.sign(a) == np.sign(b)).all()
+    return int(np.abs(a.view(np.int32).astype(np.int64) - b.view(np.int32)).max())
 
 
 def test_learning_rate_schedule_is_the_references():

@@ -13,15 +13,42 @@ import ml_collections
 import numpy as np
 import optax
 from flax.training import train_state
+from jax import flatten_util
 
 from tofjax import parallel
 from tofjax.errors import ConfigError, DataError
 
 
 class TrainState(train_state.TrainState):
-    """flax TrainState plus the BatchNorm running statistics (a separate, non-trained collection)."""
+    """flax TrainState plus the BatchNorm running statistics (a separate, non-trained collection),
+    whose optimiser runs on all parameters as one flat vector.
+
+    `params` is the model's tree; `opt_state` is the optax state of `flat(params)`
+    (`jax.flatten_util.ravel_pytree`'s order), so AdamW's moments are two vectors of all 7.6 M
+    parameters. The update is a per-tensor AdamW's, element by element (to 1-2 ulp where XLA's
+    vectorised and scalar loops round a division differently, as jitted and eager optax do); a
+    per-tensor state costs a kernel or three per tensor and per moment (~2,000 of the train
+    step's ~6,500, and half its compile time on XLA:CPU: experiments/results/train_speed.md).
+    """
 
     batch_stats: Any = None
+
+    @classmethod
+    def create(cls, *, apply_fn, params, tx, **kwargs):
+        return cls(step=0, apply_fn=apply_fn, params=params, tx=tx, opt_state=init_optimizer(tx, params),
+                   **kwargs)
+
+    def apply_gradients(self, *, grads, **kwargs):
+        """One optimiser step on flat(params) with flat(grads); other fields from kwargs."""
+        flat_params, unravel = flatten_util.ravel_pytree(self.params)
+        updates, opt_state = self.tx.update(flatten_util.ravel_pytree(grads)[0], self.opt_state, flat_params)
+        return self.replace(step=self.step + 1, params=unravel(optax.apply_updates(flat_params, updates)),
+                            opt_state=opt_state, **kwargs)
+
+
+def init_optimizer(tx: optax.GradientTransformation, params) -> Any:
+    """The optimiser state of a TrainState: `tx` initialised on the flat parameter vector."""
+    return tx.init(flatten_util.ravel_pytree(params)[0])
 
 
 def model_config_from(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:

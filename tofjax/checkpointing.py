@@ -334,7 +334,45 @@ def restore(manager: ocp.CheckpointManager, step: int | None, target_state: Any,
     try:
         restored = manager.restore(step, args=ocp.args.Composite(**items))
     except Exception as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise UnreadableCheckpointError(f"{where}: corrupt or incompatible checkpoint "
-                              f"({type(e).__name__}: {msg[:200]})") from e
+        per_tensor = _per_tensor_moments(target_state)
+        if per_tensor is None or not _saved_per_tensor_moments(where):
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            raise UnreadableCheckpointError(f"{where}: corrupt or incompatible checkpoint "
+                                            f"({type(e).__name__}: {msg[:200]})") from e
+        # Written before the optimiser ran on the flat parameter vector: moments per tensor.
+        items["state"] = ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct, per_tensor))
+        restored = manager.restore(step, args=ocp.args.Composite(**items))
+        state = restored["state"]
+        return state.replace(opt_state=_flatten_moments(state.opt_state, state.params)), int(step)
     return restored["state"], int(step)
+
+
+def _per_tensor_moments(target_state: Any):
+    """`target_state` (a TrainState) with its optimiser state laid out per tensor, as tofjax wrote
+    it before the flat optimiser (shapes only); None for a state that is not a TrainState."""
+    if not all(hasattr(target_state, a) for a in ("tx", "params", "opt_state")):
+        return None
+    sharding = getattr(jax.tree.leaves(target_state.opt_state)[0], "sharding", None)
+    shapes = jax.eval_shape(target_state.tx.init, target_state.params)
+    return target_state.replace(opt_state=jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes))
+
+
+def _saved_per_tensor_moments(step_dir: str) -> bool:
+    """Whether the checkpoint's saved tree has per-tensor moments (keys under opt_state.0.mu)."""
+    try:
+        meta = ocp.StandardCheckpointer().metadata(os.path.join(step_dir, "state"))
+        tree = getattr(meta, "item_metadata", meta)
+        tree = getattr(tree, "tree", tree)
+        return isinstance(tree["opt_state"][0]["mu"], dict)
+    except Exception:  # noqa: BLE001  (unreadable metadata: not this layout)
+        return False
+
+
+def _flatten_moments(opt_state, params):
+    """The per-tensor optimiser state of `params` with every params-shaped subtree raveled."""
+    from jax import flatten_util
+
+    treedef = jax.tree.structure(params)
+    return jax.tree.map(lambda sub: flatten_util.ravel_pytree(sub)[0], opt_state,
+                        is_leaf=lambda sub: jax.tree.structure(sub) == treedef)

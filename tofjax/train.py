@@ -15,6 +15,7 @@ import sys
 from typing import Callable, Sequence
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
@@ -55,16 +56,20 @@ def compute_gradients(params, batch_stats, batch: dict, scale_weights: jax.Array
     return loss, aux, new_stats, grads
 
 
-def apply_update(state: TrainState, loss: jax.Array, grads, new_stats) -> tuple[TrainState, jax.Array]:
-    """AdamW step and BatchNorm statistics, unless the loss or a gradient is non-finite: then
+def apply_update(state: TrainState, loss: jax.Array, grads, new_stats) -> tuple[TrainState, jax.Array, jax.Array]:
+    """AdamW step and BatchNorm statistics, unless the loss or the gradient is non-finite: then
     params and optimiser state stay untouched (the step counter still advances, so the data
-    and log stay aligned). Returns (state, finite)."""
-    finite = jnp.isfinite(loss) & jnp.all(jnp.asarray(
-        [jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
+    and log stay aligned). Returns (state, finite, gradient norm).
+
+    The gradient counts as non-finite when its sum of squares is: a NaN or an inf anywhere, or
+    a norm beyond float32 (> 1.8e19), which no useful step has.
+    """
+    squares = jnp.sum(jnp.square(jax.flatten_util.ravel_pytree(grads)[0]))
+    finite = jnp.isfinite(loss) & jnp.isfinite(squares)
     updated = state.apply_gradients(grads=grads, batch_stats=new_stats)
     # Select per leaf rather than lax.cond so both branches stay one fused program.
     kept = jax.tree.map(lambda new, old: jnp.where(finite, new, old), updated, state)
-    return kept.replace(step=state.step + 1), finite
+    return kept.replace(step=state.step + 1), finite, jnp.sqrt(squares)
 
 
 def train_step(state: TrainState, batch: dict, scale_weights: jax.Array, dropout_key: jax.Array,
@@ -77,8 +82,8 @@ def train_step(state: TrainState, batch: dict, scale_weights: jax.Array, dropout
     loss, aux, new_stats, grads = compute_gradients(state.params, state.batch_stats, batch,
                                                     scale_weights, dropout_key, model=model,
                                                     loss_cfg=loss_cfg)
-    kept, finite = apply_update(state, loss, grads, new_stats)
-    out = {"loss": loss, "l1": aux["l1_pred"], "l2": aux["l2_pred"], "grad_norm": optax.tree.norm(grads),
+    kept, finite, grad_norm = apply_update(state, loss, grads, new_stats)
+    out = {"loss": loss, "l1": aux["l1_pred"], "l2": aux["l2_pred"], "grad_norm": grad_norm,
            "lr": lr_fn(_schedule_count(state.opt_state)), "finite": finite}
     return kept, out
 

@@ -114,7 +114,7 @@ def run_step(variables: dict, cfg, batch: dict, ts: dict):
         loss, _, new_stats, grads = train.compute_gradients(
             state.params, state.batch_stats, batch, weights, jax.random.PRNGKey(0), model=model,
             loss_cfg=loss_cfg, knn_override=knn)
-        new_state, finite = train.apply_update(state, loss, grads, new_stats)
+        new_state, finite, _ = train.apply_update(state, loss, grads, new_stats)
         return loss, grads, new_state, finite
 
     loss, grads, new_state, finite = jax.device_get(step(state, batch, knn))
