@@ -65,12 +65,24 @@ def parse_args(argv):
     p.add_argument("--xla-flags", default=None, help="XLA_FLAGS for this process (appended)")
     p.add_argument("--no-tofjax-flags", action="store_true",
                    help="without tofjax.cpu_flags' defaults (XLA's own settings)")
+    p.add_argument("--no-malloc-tuning", action="store_true",
+                   help="without tofjax.cpu_flags.tune_malloc (glibc's own allocator settings)")
     p.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
                    help="override a model_config field (python literal), e.g. remat=True")
     p.add_argument("--eval", action="store_true", help="also time an eval forward (batch 1)")
     p.add_argument("--dump-hlo", default=None, help="write the optimised HLO text here")
     p.add_argument("--out", default=None, help="JSON result")
     return p.parse_args(argv)
+
+
+def _git_commit() -> str:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()
+    except OSError:
+        return ""
 
 
 def _vm_hwm_mb() -> float:
@@ -159,6 +171,8 @@ def profile_step(run_once, hlo_text: str) -> dict:
     events = data["traceEvents"] if isinstance(data, dict) else data
     per = collections.defaultdict(float)
     per_op = collections.defaultdict(float)
+    per_kind = collections.defaultdict(lambda: [0, 0.0])
+    spans = []
     total = 0.0
     for e in events:
         args = e.get("args") or {}
@@ -170,24 +184,49 @@ def profile_step(run_once, hlo_text: str) -> dict:
         part, direction = classify(names.get(op))
         per[(part, direction)] += dur
         per_op[(op, names.get(op, ""))] += dur
+        kind = per_kind[op_kind(op)]
+        kind[0] += 1
+        kind[1] += dur
+        spans.append((float(e["ts"]) * 1e-6, float(e["ts"]) * 1e-6 + dur))
     rows = []
     for label in [p[0] for p in PARTS] + [REST]:
         f, b, o = per.get((label, "fwd"), 0.0), per.get((label, "bwd"), 0.0), per.get((label, "other"), 0.0)
         if f + b + o > 0:
             rows.append({"part": label, "fwd_s": f, "bwd_s": b + o})
     top = sorted(per_op.items(), key=lambda kv: -kv[1])[:40]
-    return {"profiled_wall_s": wall, "thunk_s": total, "parts": rows,
-            "top_ops": [{"op": k[0], "op_name": k[1], "s": v} for k, v in top]}
+    kinds = sorted(({"kind": k, "thunks": n, "s": t} for k, (n, t) in per_kind.items()), key=lambda r: -r["s"])
+    return {"profiled_wall_s": wall, "thunk_s": total, "thunks": len(spans), "busy_s": _union(spans),
+            "parts": rows, "kinds": kinds, "top_ops": [{"op": k[0], "op_name": k[1], "s": v} for k, v in top]}
+
+
+def op_kind(op: str) -> str:
+    """An HLO instruction's kind from its name: `transpose_copy_fusion.12` -> transpose_copy_fusion."""
+    return re.sub(r"(\.\d+)+$", "", op)
+
+
+def _union(spans: list[tuple[float, float]]) -> float:
+    """Seconds during which at least one thunk ran (the rest of the step is the executor's and
+    the host's own time: dispatch, waits, Python)."""
+    busy, end = 0.0, float("-inf")
+    for a, b in sorted(spans):
+        if b > end:
+            busy += b - max(a, end)
+            end = b
+    return busy
 
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     if args.xla_flags:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + args.xla_flags).strip()
+    malloc_tuned = False
     if not args.no_tofjax_flags:
         from tofjax import cpu_flags
 
-        cpu_flags.apply()
+        env = dict(os.environ) if args.no_malloc_tuning else os.environ
+        cpu_flags.apply(env)
+        os.environ["XLA_FLAGS"] = env.get("XLA_FLAGS", "")
+        malloc_tuned = not args.no_malloc_tuning and getattr(cpu_flags, "tune_malloc", None) is not None
     import ast
 
     import jax
@@ -248,6 +287,7 @@ def main(argv=None) -> int:
     result = {
         "batch": args.batch, "height": h, "width": w, "points": args.points,
         "xla_flags": os.environ.get("XLA_FLAGS", ""), "model_overrides": args.model,
+        "malloc_tuned": malloc_tuned, "git_commit": _git_commit(),
         "loadavg_start": open("/proc/loadavg").read().split()[:3],
         "lower_s": lower_s, "compile_s": compile_s, "first_step_s": first_s,
         "step_s": times, "step_median_s": float(np.median(times)),
@@ -301,6 +341,11 @@ def report(r: dict) -> str:
         for row in p["parts"]:
             share = (row["fwd_s"] + row["bwd_s"]) / max(p["thunk_s"], 1e-9)
             lines.append(f"| {row['part']} | {row['fwd_s']:.3f} | {row['bwd_s']:.3f} | {100 * share:.1f} % |")
+        lines.append(f"{p.get('thunks', 0)} thunks; at least one running {p.get('busy_s', 0):.3f} s of the "
+                     f"{p['profiled_wall_s']:.3f} s wall")
+        lines.append("thunk kinds (count, thunk s):")
+        for row in p.get("kinds", [])[:15]:
+            lines.append(f"  {row['s']:.3f} {row['thunks']:5d} {row['kind']}")
         lines.append("top ops (thunk s):")
         for t in p["top_ops"][:25]:
             lines.append(f"  {t['s']:.3f} {t['op']}  {t['op_name'][-110:]}")

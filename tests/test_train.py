@@ -50,6 +50,20 @@ def test_same_seed_same_losses_and_exact_resume(tmp_path):
     assert len(set(straight.values())) > 1  # it actually trains
 
 
+def test_the_train_step_compiled_alongside_the_init_is_the_one_the_loop_runs(tmp_path, caplog):
+    """CompiledAhead's abstract arguments match the loop's first call: one compile only."""
+    import logging
+
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level(logging.WARNING, logger="jax._src.dispatch"):
+            _train(tmp_path / "run", 2)
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    compiles = [r.getMessage() for r in caplog.records if "compilation of jit(train_step)" in r.getMessage()]
+    assert len(compiles) == 1, compiles
+
+
 def test_nonfinite_step_is_skipped_or_stops(tmp_path):
     records = make_records(4, 16, 24, 8, nan_sample=1)  # every batch of 4 holds the NaN sample
     state = _train(tmp_path / "skip", 2, records=records)

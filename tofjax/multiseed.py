@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from tofjax import checkpointing, parallel, train
+from tofjax import checkpointing, cpu_flags, parallel, train
 from tofjax.builders import make_train_loader
 
 
@@ -80,7 +80,9 @@ def make_stacked_train_step(model, config, steps_per_epoch: int, mesh):
     rep, bsh = parallel.replicated(mesh), parallel.batch_sharding(mesh)
     fn = functools.partial(stacked_train_step, model=model, loss_cfg=config.loss,
                            lr_fn=train.learning_rate_fn(config, steps_per_epoch))
-    return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,))
+    return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,),
+                   compiler_options=cpu_flags.train_step_compiler_options(
+                       pixels_per_step=config.batch_size * config.data.height * config.data.width))
 
 
 def seed_config(config: ml_collections.ConfigDict, seed: int) -> ml_collections.ConfigDict:
@@ -123,13 +125,15 @@ def train_seeds_in_parallel(config: ml_collections.ConfigDict, seeds: Sequence[i
         rep = parallel.replicated(mesh)
         return jax.tree.map(lambda x: jax.ShapeDtypeStruct((len(seeds),) + x.shape, x.dtype, sharding=rep), single)
 
+    p_step = train.CompiledAhead(make_stacked_train_step(model, group_config, spe, mesh), abstract_state,
+                                 group_config, mesh, seeds=len(seeds))
     manager, state, start, data_it = train.restore_or_init(
         manager, group_config, group_workdir, mesh=mesh, abstract_state=abstract_state,
         init_state=lambda: create_stacked_train_state(seeds, group_config, model, spe),
         make_loader=lambda start_batch=0: make_train_loader(group_config, loader_fn=loader_fn,
                                                             start_batch=start_batch),
-        what=f"the model's initialisation ({len(seeds)} seeds)")
-    p_step = make_stacked_train_step(model, group_config, spe, mesh)
+        what=f"the model's initialisation ({len(seeds)} seeds)",
+        compile_ahead=p_step)
     dropout_bases = jnp.stack([seed_keys(s)[1] for s in seeds])
     with contextlib.ExitStack() as stack:
         logs = [stack.enter_context(train.metric_writer(wd, "train", resume_step=start)) for wd in seed_workdirs]

@@ -8,20 +8,23 @@ loop, shared with seeds side by side (tofjax.multiseed), whose state is K stacke
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import os
 import sys
+import threading
 from typing import Callable, Sequence
 
 import jax
+import jax.api_util
 import jax.flatten_util
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
 
-from tofjax import checkpointing, losses, parallel, preemption
+from tofjax import checkpointing, cpu_flags, losses, parallel, preemption
 from tofjax.builders import (  # noqa: F401  (re-exported: train.build_model etc. as before)
     TrainState, abstract_train_state, build_model, create_train_state, data_source_kwargs,
     default_loader_fn, dummy_batch, learning_rate_fn, make_optimizer, model_config_from,
@@ -117,7 +120,9 @@ def make_train_step(model, config, steps_per_epoch: int, mesh):
     rep, bsh = parallel.replicated(mesh), parallel.batch_sharding(mesh)
     fn = functools.partial(train_step, model=model, loss_cfg=config.loss,
                            lr_fn=learning_rate_fn(config, steps_per_epoch))
-    return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,))
+    return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,),
+                   compiler_options=cpu_flags.train_step_compiler_options(
+                       pixels_per_step=config.batch_size * config.data.height * config.data.width))
 
 
 def total_train_steps(config, steps_per_epoch: int) -> int:
@@ -153,12 +158,13 @@ def _train_and_evaluate(config, workdir: str, *, model, loader_fn, progress: boo
     model = model if model is not None else build_model(config)
     spe = resolve_steps_per_epoch(config)
     init_key, dropout_base = jax.random.split(jax.random.PRNGKey(config.seed))
+    abstract = lambda: abstract_train_state(config, model, spe, mesh)  # noqa: E731
+    p_train = CompiledAhead(make_train_step(model, config, spe, mesh), abstract, config, mesh)
     manager, state, start, data_it = restore_or_init(
-        manager, config, workdir, mesh=mesh,
-        abstract_state=lambda: abstract_train_state(config, model, spe, mesh),
+        manager, config, workdir, mesh=mesh, abstract_state=abstract,
         init_state=lambda: create_train_state(init_key, config, model, spe),
-        make_loader=lambda start_batch=0: make_train_loader(config, loader_fn=loader_fn, start_batch=start_batch))
-    p_train = make_train_step(model, config, spe, mesh)
+        make_loader=lambda start_batch=0: make_train_loader(config, loader_fn=loader_fn, start_batch=start_batch),
+        compile_ahead=p_train)
     evaluator = Evaluator(config, model, mesh, loader_fn) if config.eval_every_epochs > 0 else None
     with metric_writer(workdir, "train", resume_step=start) as train_log, \
             metric_writer(workdir, "val", resume_step=start) as val_log:
@@ -178,21 +184,27 @@ def _train_and_evaluate(config, workdir: str, *, model, loader_fn, progress: boo
 
 
 def restore_or_init(manager, config, workdir: str, *, mesh, abstract_state: Callable, init_state: Callable,
-                    make_loader: Callable, what: str = "the model's initialisation"):
+                    make_loader: Callable, what: str = "the model's initialisation",
+                    compile_ahead: Callable[[], object] | None = None):
     """A run's state and training iterator at its first step, one seed or K stacked alike.
 
     With a checkpoint in `manager`: restored exactly from the newest intact one (weights,
     optimiser, step, data position) into abstract_state() (shapes only: no init compile).
     Without: init_state() replicated on `mesh` and a fresh iterator. make_loader(start_batch=0)
     builds the training loader. Returns (manager, state, start step, data iterator).
+
+    compile_ahead(), if given (a `CompiledAhead`: the train step compiled on abstract
+    arguments), runs on a second thread meanwhile: on a cold start the init's
+    compile and the step's overlap on two cores instead of adding up.
     """
-    if manager.latest_step() is None:
-        data_it = iter(make_loader())
-        with compiling(what):
-            state = parallel.replicate(init_state(), mesh)
-        return manager, state, 0, data_it
-    manager, state, start, data_it = restore_newest_intact(
-        manager, abstract_state(), lambda: iter(make_loader()), config, workdir)
+    with _in_background(compile_ahead):
+        if manager.latest_step() is None:
+            data_it = iter(make_loader())
+            with compiling(what + (" (and the train step, alongside)" if compile_ahead else "")):
+                state = parallel.replicate(init_state(), mesh)
+            return manager, state, 0, data_it
+        manager, state, start, data_it = restore_newest_intact(
+            manager, abstract_state(), lambda: iter(make_loader()), config, workdir)
     step_dir = os.path.join(str(manager.directory), str(start))
     if os.path.isdir(os.path.join(step_dir, "dataset")) and not checkpointing.has_data_position(step_dir):
         # Written by another number of processes: the global data order is the same, so the
@@ -200,6 +212,71 @@ def restore_or_init(manager, config, workdir: str, *, mesh, abstract_state: Call
         data_it = iter(make_loader(start_batch=start))
     log.info("resumed %s at step %d", workdir, start)
     return manager, state, start, data_it
+
+
+@contextlib.contextmanager
+def _in_background(fn: Callable[[], object] | None):
+    """Run fn() on a thread for the duration of the block; wait for it at the end. Its errors
+    are dropped: fn only warms a cache, and the same work done again in the foreground raises them."""
+    if fn is None:
+        yield
+        return
+
+    def run():
+        try:
+            fn()
+        except Exception as e:  # noqa: BLE001
+            log.debug("compile ahead failed (the loop compiles itself): %s", e)
+
+    thread = threading.Thread(target=run, name="tofjax-compile-ahead", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        thread.join()
+
+
+class CompiledAhead:
+    """A jitted train step compiled on the shapes of the loop's first call, on a thread while
+    the state is initialised (`restore_or_init`'s compile_ahead): the loop (`run_training_loop`,
+    which takes this in place of the step) runs it if the real first call has those types,
+    and compiles the step itself otherwise.
+
+    Shapes: abstract_state(), a global batch of `dummy_batch`'s keys split over `mesh`, the
+    scale weights (3,) and the dropout key ((K, 2) for K stacked `seeds`).
+    """
+
+    def __init__(self, p_step, abstract_state: Callable, config, mesh, seeds: int | None = None):
+        self.p_step, self.compiled = p_step, None
+        self._abstract_state, self._config, self._mesh, self._seeds = abstract_state, config, mesh, seeds
+
+    def __call__(self) -> None:
+        split = parallel.batch_sharding(self._mesh)
+        batch = {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=split)
+                 for k, v in dummy_batch(self._config, self._config.batch_size).items()}
+        key = jax.ShapeDtypeStruct(((self._seeds,) if self._seeds else ()) + (2,), jnp.uint32)
+        self.compiled = self.p_step.lower(self._abstract_state(), batch,
+                                          jax.ShapeDtypeStruct((3,), jnp.float32), key).compile()
+
+    def for_args(self, state, *rest):
+        """(executable, state) for a first call with (state, *rest): the step compiled ahead if
+        the arguments' types are the ones it was compiled for, else the step compiled now.
+
+        The state comes back re-expressed in the compiled step's tree: the same arrays, with
+        the abstract state's static fields (its optimiser object and apply_fn: equal in what
+        they compute, but other Python objects, and a pytree's static fields are part of its
+        type)."""
+        args = (state,) + rest
+        if self.compiled is not None:
+            want = [info._aval for info in jax.tree.leaves(self.compiled.args_info)]
+            leaves, tree = jax.tree.flatten((args, {}))
+            same = (tree.num_leaves == self.compiled.in_tree.num_leaves and len(leaves) == len(want)
+                    and all(jax.api_util.shaped_abstractify(x) == a for x, a in zip(leaves, want)))
+            if same:
+                (args, _) = jax.tree.unflatten(self.compiled.in_tree, leaves)
+                return self.compiled, args[0]
+            log.info("train step compiled ahead for other argument types; compiling it again")
+        return self.p_step.lower(*args).compile(), state
 
 
 # Seeds side by side: each seed's dropout key is fold_in(its own base, step), as in its single run.
@@ -214,7 +291,8 @@ def run_training_loop(state, p_step, data_it, *, config: ml_collections.ConfigDi
 
     state: a TrainState, or K of them stacked (leading axis K on every leaf) when `seeds` names
     the K seeds. p_step(state, batch, scale_weights (3,), dropout_key) -> (state, metrics): the
-    jitted step (`make_train_step`, or multiseed's stacked step), dropout_key (2,) uint32 or
+    jitted step (`make_train_step`, or multiseed's stacked step; or a `CompiledAhead` of it),
+    dropout_key (2,) uint32 or
     (K, 2) stacked, and then every metric with a leading axis K. dropout_base: the run's dropout
     base key, (K, 2) stacked; step s uses fold_in(base, s). data_it: the training iterator at
     batch `start`, saved with each checkpoint. train_logs: one MetricWriter per seed (one for a
@@ -292,7 +370,10 @@ def _training_loop(state, p_step, data_it, *, config, mesh, manager, steps_per_e
             step_key = fold(dropout_base, step)
             if step == start:  # compiled ahead, then every process waits for the slowest
                 with compiling(f"the train step of {k} seeds side by side" if stacked else "the train step"):
-                    p_step = p_step.lower(state, batch, weights, step_key).compile()
+                    if isinstance(p_step, CompiledAhead):
+                        p_step, state = p_step.for_args(state, batch, weights, step_key)
+                    else:
+                        p_step = p_step.lower(state, batch, weights, step_key).compile()
                 parallel.barrier("train step compiled")
             state, m = p_step(state, batch, weights, step_key)
             pending.append(m["finite"])
