@@ -27,6 +27,8 @@ def main(argv=None) -> int:
     p.add_argument("--row", default="F")
     p.add_argument("--steps", type=int, default=1)
     p.add_argument("--data", default="data/synth_ablation")
+    p.add_argument("--no-compile-ahead", action="store_true",
+                   help="compile the train step after the init, not alongside it (train.CompiledAhead off)")
     p.add_argument("--out", default=None)
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     start = time.perf_counter()
@@ -43,6 +45,8 @@ def main(argv=None) -> int:
     sys.path[:0] = [os.path.join(here, "configs", "sweeps"), os.path.join(here, "configs")]
     import ablation  # noqa: E402  (the sweep's config, not configs/ablation.py)
 
+    if args.no_compile_ahead:
+        train.CompiledAhead.__call__ = lambda self: None  # the loop then compiles the step itself
     cfg = ablation.get_config().train
     cfg.model.update(ABLATION_ROWS[args.row])
     cfg.data.root = args.data
@@ -55,7 +59,7 @@ def main(argv=None) -> int:
         trained = time.perf_counter() - t0
         with open(os.path.join(workdir, "train.jsonl")) as f:
             rows = [json.loads(line) for line in f]
-    result = {"row": args.row, "steps": args.steps, "import_s": imported, "train_and_evaluate_s": trained,
+    result = {"row": args.row, "steps": args.steps, "compile_ahead": not args.no_compile_ahead, "import_s": imported, "train_and_evaluate_s": trained,
               "cell_s": imported + trained, "losses": [r.get("loss") for r in rows],
               "loadavg": open("/proc/loadavg").read().split()[:3]}
     print(json.dumps(result))
