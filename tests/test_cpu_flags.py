@@ -39,21 +39,6 @@ def test_apply_and_the_off_switch(monkeypatch):
 
 
 
-def test_train_step_options_only_on_cpu_of_a_measured_release_and_not_when_switched_off():
-    import jax
-
-    from tofjax import cpu_flags
-
-    measured = cpu_flags.MEASURED_JAXLIB[0] <= cpu_flags._jaxlib_version() < cpu_flags.MEASURED_JAXLIB[1]
-    got = cpu_flags.train_step_compiler_options({})
-    assert got == (cpu_flags.TRAIN_STEP_OPTIONS if measured and jax.default_backend() == "cpu" else None)
-    small = cpu_flags.train_step_compiler_options({}, pixels_per_step=4 * 48 * 64)
-    large = cpu_flags.train_step_compiler_options({}, pixels_per_step=2 * 240 * 320)
-    if got is not None:
-        assert small == {**cpu_flags.TRAIN_STEP_OPTIONS, **cpu_flags.SMALL_STEP_OPTIONS} and large == got
-    assert cpu_flags.train_step_compiler_options({cpu_flags.OFF_SWITCH: "0"}) is None
-
-
 def test_malloc_tuning_applies_on_glibc():
     import platform
 

@@ -10,17 +10,12 @@
   the program for two threads running independent thunks, and keeps far more activations
   alive for it: the train step's temporaries go from 6.85 GB to 5.09 GB (peak resident set
   10.2 -> 8.3 GB), and it is faster, not slower (11.2 -> 10.1 s; compile 52 -> 43 s).
-
-- Per program, the train steps (`train_step_compiler_options()`): `xla_cpu_use_fusion_emitters
-  =false`, XLA's older loop emitter for the train step's ~3,500 fused kernels, which compiles
-  them in 25 s instead of 35 s at the sweep's size, and runs them as fast. Only for the train
-  steps: the model init compiles in 68 s with it instead of 32 s. Small steps also get LLVM -O1
-  (SMALL_STEP_OPTIONS).
-- glibc's allocator (`tune_malloc()`): XLA:CPU allocates every step's temporaries afresh (0.4 GB
+- glibc's allocator (`tune_malloc()`, called by `apply()`): XLA:CPU allocates every step's temporaries afresh (0.4 GB
   at the sweep's size, 5 GB at 240x320); glibc serves blocks this large with a fresh mmap and
   returns them on free, so every step page-faults its temporaries in again. `mallopt` with
   M_MMAP_MAX=0 and a 2 GB trim threshold keeps freed memory in the process (what torch's
-  reference measurement does with GLIBC_TUNABLES): the resident set stays at its peak.
+  reference measurement does with GLIBC_TUNABLES): the resident set stays at its peak, and
+  compiling is faster (the compiler allocates heavily: 35.6 -> 31.8 s at the sweep's size).
 XLA reads XLA_FLAGS once, when its first backend starts, so `apply()` must run before the
 first jax computation of the process. The `tofjax` command calls it first thing; the tests'
 conftest and the benchmarks do too. Library users who want the same speed call
@@ -79,32 +74,6 @@ def apply(environ=None) -> str:
     if updated != current:
         environ["XLA_FLAGS"] = updated
     return updated
-
-
-# Per-program XLA options of the jitted train steps (see the module docstring).
-TRAIN_STEP_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
-# Steps of at most this many pixels (batch x H x W) also compile their fused loops with LLVM's
-# -O1: 25 -> 19 s at the sweep's 4 x 48 x 64 (12,288), and the step runs as fast (0.85 s
-# against 0.91 s); at 2 x 240 x 320 (153,600) the step ran 13.1 s against 11.8 s, so larger
-# steps keep -O2 (experiments/results/train_speed.md). Between the two, not measured.
-SMALL_STEP_PIXELS = 4 * 12_288
-SMALL_STEP_OPTIONS = {"xla_backend_optimization_level": 1}
-
-
-def train_step_compiler_options(environ=None, pixels_per_step: int | None = None) -> dict | None:
-    """`compiler_options` for jax.jit of a train step of `pixels_per_step` (global batch x H x W):
-    TRAIN_STEP_OPTIONS (+ SMALL_STEP_OPTIONS for small steps) on the CPU backend of a measured
-    jaxlib release, else None (XLA's own settings; also with TOFJAX_XLA_DEFAULTS=0)."""
-    import jax
-
-    environ = os.environ if environ is None else environ
-    first, last = MEASURED_JAXLIB
-    version = _jaxlib_version()
-    if (environ.get(OFF_SWITCH, "1") == "0" or version is None or not first <= version < last
-            or jax.default_backend() != "cpu"):
-        return None
-    small = pixels_per_step is not None and pixels_per_step <= SMALL_STEP_PIXELS
-    return {**TRAIN_STEP_OPTIONS, **(SMALL_STEP_OPTIONS if small else {})}
 
 
 M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4  # glibc <malloc.h>

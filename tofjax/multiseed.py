@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from tofjax import checkpointing, cpu_flags, parallel, train
+from tofjax import checkpointing, parallel, train
 from tofjax.builders import make_train_loader
 
 
@@ -80,9 +80,7 @@ def make_stacked_train_step(model, config, steps_per_epoch: int, mesh):
     rep, bsh = parallel.replicated(mesh), parallel.batch_sharding(mesh)
     fn = functools.partial(stacked_train_step, model=model, loss_cfg=config.loss,
                            lr_fn=train.learning_rate_fn(config, steps_per_epoch))
-    return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,),
-                   compiler_options=cpu_flags.train_step_compiler_options(
-                       pixels_per_step=config.batch_size * config.data.height * config.data.width))
+    return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,))
 
 
 def seed_config(config: ml_collections.ConfigDict, seed: int) -> ml_collections.ConfigDict:

@@ -24,7 +24,7 @@ import ml_collections
 import numpy as np
 import optax
 
-from tofjax import checkpointing, cpu_flags, losses, parallel, preemption
+from tofjax import checkpointing, losses, parallel, preemption
 from tofjax.builders import (  # noqa: F401  (re-exported: train.build_model etc. as before)
     TrainState, abstract_train_state, build_model, create_train_state, data_source_kwargs,
     default_loader_fn, dummy_batch, learning_rate_fn, make_optimizer, model_config_from,
@@ -120,9 +120,7 @@ def make_train_step(model, config, steps_per_epoch: int, mesh):
     rep, bsh = parallel.replicated(mesh), parallel.batch_sharding(mesh)
     fn = functools.partial(train_step, model=model, loss_cfg=config.loss,
                            lr_fn=learning_rate_fn(config, steps_per_epoch))
-    return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,),
-                   compiler_options=cpu_flags.train_step_compiler_options(
-                       pixels_per_step=config.batch_size * config.data.height * config.data.width))
+    return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,))
 
 
 def total_train_steps(config, steps_per_epoch: int) -> int:
