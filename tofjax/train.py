@@ -192,8 +192,8 @@ def restore_or_init(manager, config, workdir: str, *, mesh, abstract_state: Call
     builds the training loader. Returns (manager, state, start step, data iterator).
 
     compile_ahead(), if given (a `CompiledAhead`: the train step compiled on abstract
-    arguments), runs on a second thread meanwhile: on a cold start the init's
-    compile and the step's overlap on two cores instead of adding up.
+    arguments), runs on a second thread meanwhile: on a cold start the init's compile and the
+    step's then overlap (in part: XLA's compile itself uses both cores for much of its work).
     """
     with _in_background(compile_ahead):
         if manager.latest_step() is None:
@@ -215,7 +215,7 @@ def restore_or_init(manager, config, workdir: str, *, mesh, abstract_state: Call
 @contextlib.contextmanager
 def _in_background(fn: Callable[[], object] | None):
     """Run fn() on a thread for the duration of the block; wait for it at the end. Its errors
-    are dropped: fn only warms a cache, and the same work done again in the foreground raises them."""
+    are dropped: fn only does ahead what the loop would otherwise do itself, and that raises them."""
     if fn is None:
         yield
         return
