@@ -36,7 +36,7 @@ class TrainState(train_state.TrainState):
     @classmethod
     def create(cls, *, apply_fn, params, tx, **kwargs):
         # An int32 array, not flax's Python 0 (a weakly typed int32 once on the device): a restored
-        # step is a plain int32, and the train step compiled ahead (train.compile_step_ahead) is
+        # step is a plain int32, and the train step compiled ahead (train.CompiledAhead) is
         # found again only for the exact input types.
         return cls(step=jnp.zeros((), jnp.int32), apply_fn=apply_fn, params=params, tx=tx,
                    opt_state=init_optimizer(tx, params), **kwargs)

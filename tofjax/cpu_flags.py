@@ -10,9 +10,9 @@
   the program for two threads running independent thunks, and keeps far more activations
   alive for it: the train step's temporaries go from 6.85 GB to 5.09 GB (peak resident set
   10.2 -> 8.3 GB), and it is faster, not slower (11.2 -> 10.1 s; compile 52 -> 43 s).
-- glibc's allocator (`tune_malloc()`, called by `apply()`): XLA:CPU allocates every step's temporaries afresh (0.4 GB
-  at the sweep's size, 5 GB at 240x320); glibc serves blocks this large with a fresh mmap and
-  returns them on free, so every step page-faults its temporaries in again. `mallopt` with
+- glibc's allocator (`tune_malloc()`, called by `apply()`): XLA:CPU allocates every step's
+  temporaries afresh (0.4 GB at the sweep's size, 5 GB at 240x320); glibc serves blocks this
+  large with a fresh mmap and returns them on free, so each step maps them in again. `mallopt` with
   M_MMAP_MAX=0 and a 2 GB trim threshold keeps freed memory in the process (what torch's
   reference measurement does with GLIBC_TUNABLES): the resident set stays at its peak, and
   compiling is faster (the compiler allocates heavily: 35.6 -> 31.8 s at the sweep's size).

@@ -30,7 +30,7 @@ def main(argv: list[str]) -> int:
     import jax
     import jax.numpy as jnp
 
-    from tofjax import builders, checkpointing, parallel, train
+    from tofjax import checkpointing, parallel, train
     from tofjax.interop.torch_convert import convert_state_dict, load_state_dict
 
     config = fv.config
@@ -42,8 +42,7 @@ def main(argv: list[str]) -> int:
     target = train.abstract_train_state(config, model, 1, mesh)
     params = jax.tree.map(lambda t, v: jnp.asarray(v, t.dtype), target.params, variables["params"])
     stats = jax.tree.map(lambda t, v: jnp.asarray(v, t.dtype), target.batch_stats, variables.get("batch_stats", {}))
-    state = train.TrainState(step=jnp.zeros((), target.step.dtype), apply_fn=model.apply, params=params,
-                             tx=target.tx, opt_state=builders.init_optimizer(target.tx, params), batch_stats=stats)
+    state = train.TrainState.create(apply_fn=model.apply, params=params, tx=target.tx, batch_stats=stats)
     state = parallel.replicate(state, mesh)
     manager = checkpointing.make_manager(fv.out)
     checkpointing.save(manager, 0, state, None, config)
