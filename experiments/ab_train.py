@@ -21,12 +21,14 @@ import json, os, sys, time
 import jax, jax.numpy as jnp
 sys.path.insert(0, os.path.join(os.environ["TREE"], "experiments", "configs"))
 import laser_tof
-from tofjax import parallel, train
+from tofjax import parallel
+from tofjax.training import train
+from tofjax.models import toformer
 from tofjax.models.toformer import example_batch
 b, h, w, n = (int(v) for v in sys.argv[1:5])
 config = laser_tof.get_config()
 config.data.height, config.data.width, config.data.num_points, config.batch_size = h, w, n, b
-model = train.build_model(config)
+model = toformer.build_model(config)
 mesh = parallel.make_mesh()
 state = parallel.replicate(train.create_train_state(jax.random.PRNGKey(0), config, model, 100), mesh)
 batch = parallel.shard_batch(example_batch(b, h, w, n), mesh)

@@ -3,7 +3,7 @@
     PYTHONPATH=. python3 experiments/ablation_cost.py [--height 480 --width 640 --points 2000]
 
 Counted by tracing only (`jax.eval_shape`): nothing is compiled or run, so this takes seconds on
-a CPU. GFLOPs in the paper's convention (`tofjax.flops.paper_convention_counts`) and, beside
+a CPU. GFLOPs in the paper's convention (`tofjax.models.flops.paper_convention_counts`) and, beside
 them, the part of it from convolutions and linear layers alone.
 """
 
@@ -13,7 +13,7 @@ import argparse
 
 
 def row_costs(height: int, width: int, points: int) -> list[dict]:
-    from tofjax.flops import model_cost
+    from tofjax.models.flops import model_cost
     from tofjax.models.toformer import ABLATION_ROWS, PAPER_GFLOPS_480x640, model_config
 
     out = []

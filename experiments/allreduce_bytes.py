@@ -19,8 +19,10 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 from standin import load_config  # noqa: E402
 
-from tofjax import parallel, train  # noqa: E402
-from tofjax.models.toformer import example_batch  # noqa: E402
+from tofjax import parallel
+from tofjax.training import train
+from tofjax.models import toformer
+from tofjax.models.toformer import example_batch
 
 BYTES = {"f32": 4, "f16": 2, "bf16": 2, "s32": 4, "pred": 1, "u32": 4, "f64": 8, "s64": 8}
 
@@ -30,7 +32,7 @@ def main() -> None:
     config = load_config("laser_tof")
     config.data.height, config.data.width, config.data.num_points = 48, 64, 64
     config.batch_size = n
-    model = train.build_model(config)
+    model = toformer.build_model(config)
     mesh = parallel.make_mesh()
     state = jax.eval_shape(lambda k: train.create_train_state(k, config, model, 10), jax.random.PRNGKey(0))
     batch = example_batch(n, 48, 64, 64)

@@ -5,7 +5,7 @@ on an empty compilation cache, one fresh process per measurement.
 
 The cell is the ablation sweep's (experiments/configs/sweeps/ablation.py: batch 4, 48x64, 128
 points, ToF&Visual) trained for `--steps` steps from scratch in a new workdir, through
-`tofjax.train.train_and_evaluate` as the sweep runs it. Reported: wall seconds from the process
+`tofjax.training.train.train_and_evaluate` as the sweep runs it. Reported: wall seconds from the process
 start to the end of training (imports, model and loader, the init and train-step compiles, the
 steps and the final checkpoint); with the default single step that is the cell's time to its
 first trained step. Needs the sweep's dataset (`data/synth_ablation`, written
@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", None)  # a cold start: nothing cached
-    from tofjax import train
+    from tofjax.training import train
     from tofjax.models.toformer import ABLATION_ROWS
 
     here = os.path.dirname(os.path.abspath(__file__))

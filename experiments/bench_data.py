@@ -49,7 +49,7 @@ def bench_pipeline(h: int, w: int, frames: int, workers: int, batch: int, steps:
               f"({(time.perf_counter() - t0) / n:.2f} s/frame incl. PNG writing)")
         for train in (False, True):
             ds = make_loader(d, "train", batch_size=batch, train=train, worker_count=workers,
-                             shard_index=0, shard_count=1)
+                             shard_index=0, shard_count=1, max_depth=40.0)
             it = iter(ds)
             next(it)   # warm-up (worker start-up)
             t0 = time.perf_counter()

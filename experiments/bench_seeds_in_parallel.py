@@ -60,8 +60,11 @@ def step_times(args, repeats: int = 5) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from tofjax import multiseed, parallel, sweep, train
-    from tofjax.builders import make_train_loader
+    from tofjax.training import multiseed, train
+    from tofjax.models import toformer
+    from tofjax import parallel
+    from tofjax.studies import sweep
+    from tofjax.data.loaders import make_train_loader
 
     # The loop's per-seed dropout keys (train.run_training_loop): fold_in(base, step) per seed.
     fold_per_seed = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)))
@@ -74,7 +77,7 @@ def step_times(args, repeats: int = 5) -> dict:
     seeds = list(range(args.seeds))
     cfg = sweep.cell_config(sweep_cfg, args.row, seeds[0])
     mesh = parallel.make_mesh()
-    model = train.build_model(cfg)
+    model = toformer.build_model(cfg)
     spe = train.resolve_steps_per_epoch(cfg)
     batch = parallel.shard_batch(next(iter(make_train_loader(cfg))), mesh)
     weights = jnp.asarray([0.8, 0.16, 0.04], jnp.float32)

@@ -7,7 +7,7 @@ a per-part split of forward and backward time from the XLA profiler.
 One process = one configuration (XLA_FLAGS are read at import, so flag variants need their
 own process; `--xla-flags` sets them before jax is imported). tofjax's XLA:CPU defaults
 (`tofjax.cpu_flags`, what the `tofjax` command runs with) are on unless `--no-tofjax-flags`.
-The step is `tofjax.train.make_train_step` exactly as training runs it (forward, multi-scale loss, backward, AdamW,
+The step is `tofjax.training.train.make_train_step` exactly as training runs it (forward, multi-scale loss, backward, AdamW,
 BatchNorm statistics, finiteness check), on `example_batch` data, converted-weight-free
 (random init: timings do not depend on the weights).
 
@@ -233,7 +233,9 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from tofjax import parallel, train
+    from tofjax import parallel
+    from tofjax.training import train
+    from tofjax.models import toformer
     from tofjax.models.toformer import example_batch
 
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs"))
@@ -247,7 +249,7 @@ def main(argv=None) -> int:
         key, value = item.split("=", 1)
         config.model[key] = ast.literal_eval(value)
     hwm_start = _vm_hwm_mb()
-    model = train.build_model(config)
+    model = toformer.build_model(config)
     mesh = parallel.make_mesh()
     state = parallel.replicate(train.create_train_state(jax.random.PRNGKey(0), config, model, 100), mesh)
     batch = parallel.shard_batch(example_batch(args.batch, h, w, args.points), mesh)

@@ -22,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tofjax import cpu_flags, losses
+from tofjax import cpu_flags
+from tofjax.training import losses
 from tofjax.models.toformer import ToFormer, example_batch, model_config
 
 CASES = (("reference", 0.0), ("reference", 1 / 9), ("flax", 0.0), ("flax", 1 / 9))

@@ -37,9 +37,9 @@ LABELS = {"tof": "raw ToF", "model": "completed from ToF", "model_tv": "complete
 
 def model_fn(workdir: str, checkpoint: str):
     """(predict(rgb uint8 (H,W,3), tof (H,W), K (4,)) -> (H,W) metres, config, step)."""
-    from tofjax.commands.predict import predictor
+    from tofjax.inference import predictor
     from tofjax.data.sample import assemble_sample
-    from tofjax.evaluate import load_checkpoint
+    from tofjax.inference import load_checkpoint
 
     config, model, variables, step = load_checkpoint(workdir, checkpoint)
     forward = predictor(model)

@@ -1,7 +1,7 @@
 """Re-score a sweep's results.json with the paired statistics of today's tofjax, no retraining.
 
 A sweep's results.json keeps every cell's scores (`cells`), so the differences to the reference
-row and the paper's claims (tofjax.sweep.rescore: paired by seed, 95 % CIs, paired t and exact
+row and the paper's claims (tofjax.studies.sweep.rescore: paired by seed, 95 % CIs, paired t and exact
 sign-flip p, Holm, verdicts, detectable differences) can be recomputed from it alone, with
 rows trained elsewhere on the same batches beside it:
 
@@ -19,7 +19,7 @@ import json
 import os
 import sys
 
-from tofjax import sweep
+from tofjax.studies import sweep
 
 
 def main(argv=None) -> int:
@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     p.add_argument("results", help="a sweep's results.json")
     p.add_argument("--out", required=True, help="folder for results.{json,md,csv,png}")
     p.add_argument("--external", action="append", default=[],
-                   help="an external result file to pair with its row (tofjax.sweep.EXTERNAL_FORMAT); repeatable")
+                   help="an external result file to pair with its row (tofjax.studies.sweep.EXTERNAL_FORMAT); repeatable")
     args = p.parse_args(argv)
     try:
         with open(args.results, encoding="utf-8") as f:

@@ -81,7 +81,7 @@ def main() -> int:
 
     if a.coordinator:
         parallel.initialize(a.coordinator, a.num_processes, a.process_id, peer_timeout_s=a.peer_timeout)
-        from tofjax import preemption
+        from tofjax.training import preemption
 
         preemption.start_peer_watchdog(a.peer_timeout, "tofjax train")  # as `tofjax train` does
 
@@ -90,7 +90,7 @@ def main() -> int:
         import grain  # noqa: F401
 
         from standin import TinyNet, tiny_config
-        from tofjax import train
+        from tofjax.training import train
         from tofjax.data.pipeline import make_loader
 
         cfg = tiny_config(num_train_steps=a.steps, **{k: ast.literal_eval(v) for k, v in

@@ -97,7 +97,7 @@ if __name__ == "__main__":
     # python standin.py WORKDIR STEPS [overrides as k=v...]: a training run in a fresh process.
     import ast
 
-    from tofjax import train
+    from tofjax.training import train
 
     workdir, steps = sys.argv[1], int(sys.argv[2])
     kv = dict(a.split("=", 1) for a in sys.argv[3:])

@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 
 from standin import TinyNet, loader_fn_for, make_records, tiny_config
-from tofjax import checkpointing, parallel, train
+from tofjax.training import checkpointing, train
+from tofjax import errors
 
 
+from tofjax import parallel
 @pytest.fixture(scope="module")
 def state():
     cfg = tiny_config()
@@ -69,7 +71,7 @@ def test_corrupt_checkpoint_is_a_one_line_error(tmp_path, state):
         for name in files:
             with open(os.path.join(root, name), "wb") as f:
                 f.write(b"garbage")
-    with pytest.raises(checkpointing.CheckpointError) as err:
+    with pytest.raises(errors.CheckpointError) as err:
         checkpointing.restore(checkpointing.make_manager(str(tmp_path)), None, state)
     assert "corrupt" in str(err.value) and "\n" not in str(err.value)
 
@@ -80,7 +82,7 @@ def test_checkpoint_from_another_config_is_refused(tmp_path):
     train.train_and_evaluate(cfg, str(tmp_path), model=TinyNet(), progress=False,
                              loader_fn=loader_fn_for(records))
     other = tiny_config(num_train_steps=2, **{"model.knn_k": 10})
-    with pytest.raises(checkpointing.CheckpointError, match=r"model.knn_k=20.*model.knn_k=10"):
+    with pytest.raises(errors.CheckpointError, match=r"model.knn_k=20.*model.knn_k=10"):
         train.train_and_evaluate(other, str(tmp_path), model=TinyNet(), progress=False,
                                  loader_fn=loader_fn_for(records))
 
@@ -91,7 +93,7 @@ def test_resume_with_changed_fields_is_refused_unless_allowed(tmp_path, capsys):
         tiny_config(num_train_steps=steps, **o), str(tmp_path), model=TinyNet(), progress=False,
         loader_fn=loader_fn_for(records), **({"allow_config_change": True} if allow else {}))
     run(1)
-    with pytest.raises(checkpointing.CheckpointError, match=r"optim.learning_rate, seed.*--allow_config_change"):
+    with pytest.raises(errors.CheckpointError, match=r"optim.learning_rate, seed.*--allow_config_change"):
         run(2, **{"optim.learning_rate": 0.02, "seed": 5})
     err = capsys.readouterr().err.splitlines()
     assert "  optim.learning_rate: 0.01 -> 0.02" in err and "  seed: 0 -> 5" in err
@@ -113,7 +115,7 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, cap
         for name in files:
             with open(os.path.join(root, name), "wb") as f:
                 f.write(b"garbage")
-    with caplog.at_level("WARNING", logger="tofjax.train"):
+    with caplog.at_level("WARNING", logger="tofjax.training.train"):
         state = run(3)
     warning = " ".join(r.getMessage() for r in caplog.records if r.levelname == "WARNING")
     assert os.path.join("checkpoints", "2") in warning and "step 1" in warning and "2.corrupt" in warning
@@ -156,7 +158,7 @@ def test_workdir_of_an_old_ablation_row_is_refused(tmp_path, state, row):
     mgr = checkpointing.make_manager(str(tmp_path))
     checkpointing.save(mgr, 1, state, None, _old_row_config(row))
     mgr.wait_until_finished()
-    with pytest.raises(checkpointing.CheckpointError, match=r"checkpoint was written with model\."):
+    with pytest.raises(errors.CheckpointError, match=r"checkpoint was written with model\."):
         train.train_and_evaluate(_row_config(row, num_train_steps=2), str(tmp_path), model=TinyNet(),
                                  progress=False, loader_fn=loader_fn_for(make_records(8, 16, 24, 8)))
 

@@ -7,8 +7,9 @@ import jax
 import numpy as np
 
 from standin import TinyNet, loader_fn_for, make_records, tiny_config
-from tofjax import metrics, parallel, report
-from tofjax.evaluate import Evaluator
+from tofjax.evaluation import metrics, report
+from tofjax import parallel
+from tofjax.evaluation.evaluate import Evaluator
 
 
 def test_evaluator_matches_direct_metrics_and_writes_report(tmp_path):

@@ -200,10 +200,10 @@ def test_workdir_checkpoint_export(tmp_path, capsys):
     assert meta["exported_for"] == {"batch": 1, "height": 32, "width": 48, "points": 64}
     import jax
 
-    from tofjax.evaluate import load_checkpoint
+    from tofjax.inference import load_checkpoint
     from tofjax.export.build import serving_function
     from tofjax.models.toformer import example_batch
-    from tofjax.train import model_config_from
+    from tofjax.models.toformer import model_config_from
 
     config, _, variables, _ = load_checkpoint(workdir, "best")
     args = _inputs(example_batch(1, 48, 32, 64, seed=2))

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tofjax.flops import count_macs, paper_convention_counts
+from tofjax.models.flops import count_macs, paper_convention_counts
 from tofjax.models.layers import ChannelAttention, ConvTranspose3x3s2, DepthwiseConv3x3, batch_norm
 from tofjax.ops.image import conv_transpose_3x3_s2
 
@@ -73,7 +73,7 @@ def test_paper_convention_counts_layer_by_layer():
 def test_rows_without_the_3d_branch_match_the_paper_to_the_hundredth():
     """The paper's table (PAPER_TABLES.md) at 640x480: A 417.73 and E 440.52 GFLOPs, BatchNorm
     and average-pool terms included (2.14 G of them: dropping the BN rule shows here)."""
-    from tofjax.flops import model_cost
+    from tofjax.models.flops import model_cost
     from tofjax.models.toformer import ABLATION_ROWS, model_config
 
     for row, paper in (("A", 417.73), ("E", 440.52)):

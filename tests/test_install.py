@@ -38,4 +38,4 @@ def test_wheel_install_runs_the_demo(tmp_path):
     shown = subprocess.run([sys.executable, "-m", "tofjax", "train", "--config", "laser_tof", "--print_config"],
                            env=env, cwd=run, capture_output=True, text=True, timeout=300)
     assert shown.returncode == 0, shown.stderr[-2000:]
-    assert "model.drop_path_rate=0.0" in shown.stdout and "data.max_depth=40.0" in shown.stdout
+    assert "model.drop_path_rate=0.0" in shown.stdout and "model.max_depth=40.0" in shown.stdout

@@ -13,21 +13,21 @@ PACKAGE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 # Lowest first. A module belongs to the first layer with a prefix of its name.
 LAYERS = [
     # 0: building blocks without a model or a dataset
-    ("tofjax.errors", "tofjax.cpu_flags", "tofjax.logging_utils", "tofjax.parallel", "tofjax.preemption", "tofjax.ops",
-     "tofjax.losses", "tofjax.metrics", "tofjax.baselines"),
-    # 1: the network, and the data it reads
-    ("tofjax.models", "tofjax.flops", "tofjax.data"),
+    ("tofjax.errors", "tofjax.cpu_flags", "tofjax.logging_utils", "tofjax.parallel", "tofjax.ops"),
+    # 1: the network, the data it reads, and what scores it: loss, metrics, classical fills
+    ("tofjax.models", "tofjax.data", "tofjax.training.losses", "tofjax.training.preemption",
+     "tofjax.evaluation.metrics", "tofjax.evaluation.baselines"),
     # 2: what is built on the data and the network's variables
-    ("tofjax.groundtruth", "tofjax.checkpointing", "tofjax.report"),
-    # 3: model, train state and loaders from a config
-    ("tofjax.builders",),
-    # 4: evaluation, then training (which validates with it)
-    ("tofjax.evaluate",),
-    ("tofjax.train",),
-    # 6: tools built on training and evaluation
-    ("tofjax.configs", "tofjax.interop", "tofjax.export", "tofjax.mapping", "tofjax.multiseed", "tofjax.sweep", "tofjax.studies",
-     "tofjax.bench", "tofjax.demo"),
-    # 7: the command line
+    ("tofjax.groundtruth", "tofjax.training.checkpointing", "tofjax.evaluation.report"),
+    # 3: a trained run, restored for prediction
+    ("tofjax.inference",),
+    # 4: evaluation, then training (which validates with it), then seeds side by side
+    ("tofjax.evaluation.evaluate",),
+    ("tofjax.training.train",),
+    ("tofjax.training.multiseed",),
+    # 7: tools built on training, evaluation and inference
+    ("tofjax.configs", "tofjax.interop", "tofjax.export", "tofjax.mapping", "tofjax.studies"),
+    # 8: the command line
     ("tofjax.commands", "tofjax.cli", "tofjax.__main__"),
 ]
 
@@ -43,7 +43,17 @@ def _modules() -> dict[str, str]:
     return out
 
 
+# Packages whose __init__ is only a docstring: their modules have their own layers above.
+DOCSTRING_PACKAGES = ("tofjax.training", "tofjax.evaluation", "tofjax.studies")
+# The root holds what every floor uses, the inference path and the command line; the rest of the
+# run lives in its package (models, data, training, evaluation, studies, ...).
+ROOT_MODULES = {"tofjax", "tofjax.__main__", "tofjax.cli", "tofjax.cpu_flags", "tofjax.errors",
+                "tofjax.inference", "tofjax.logging_utils", "tofjax.parallel"}
+
+
 def _layer(module: str) -> int:
+    if module in DOCSTRING_PACKAGES:
+        return 0
     for i, prefixes in enumerate(LAYERS):
         if any(module == p or module.startswith(p + ".") for p in prefixes):
             return i
@@ -61,7 +71,7 @@ def _imports(name: str, path: str, known: dict) -> set[str]:
             base = node.module or ""
             if node.level:
                 base = ".".join(package.split(".")[:len(package.split(".")) - node.level + 1] + ([base] if base else []))
-            # `from tofjax import train` imports the module tofjax.train
+            # `from tofjax import train` imports the module tofjax.training.train
             targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in known else base for a in node.names]
         else:
             continue
@@ -106,6 +116,20 @@ def test_no_import_cycle():
         if m not in state:
             visit(m, [m])
     assert not cycles, "\n".join(cycles)
+
+
+def test_the_root_shows_the_spine():
+    root = {m for m in _graph() if m.count(".") <= 1 and m.rpartition(".")[2] not in _packages()}
+    assert root == ROOT_MODULES, f"root modules {sorted(root - ROOT_MODULES)} belong in a package"
+
+
+def _packages() -> set[str]:
+    return {d for d in os.listdir(PACKAGE) if os.path.isfile(os.path.join(PACKAGE, d, "__init__.py"))}
+
+
+def test_docstring_packages_import_nothing():
+    for package in DOCSTRING_PACKAGES:
+        assert not _graph()[package], f"{package}/__init__.py imports {_graph()[package]}"
 
 
 @pytest.mark.parametrize("module", ["tofjax.data.make_data", "tofjax.groundtruth.cli", "tofjax.data.show_sample"])

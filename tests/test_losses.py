@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 
-from tofjax import losses
+from tofjax.training import losses
 
 
 def test_l1_l2_per_sample_mean_over_valid_gt():

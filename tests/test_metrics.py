@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from tofjax import baselines, metrics
+from tofjax.evaluation import baselines, metrics
 
 
 def _maps():

@@ -1,4 +1,4 @@
-"""Seeds side by side (tofjax.multiseed): K seeds in one vmapped step give each seed the losses of
+"""Seeds side by side (tofjax.training.multiseed): K seeds in one vmapped step give each seed the losses of
 its own single run on the same batches."""
 
 import os
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from standin import loader_fn_for, make_records, tiny_config
-from tofjax import checkpointing, multiseed, train
+from tofjax.training import checkpointing, multiseed, train
 from tofjax.logging_utils import read_jsonl
 
 

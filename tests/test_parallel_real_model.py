@@ -16,7 +16,9 @@ import json, sys
 import jax, numpy as np
 sys.path.insert(0, sys.argv[1])
 from standin import load_config
-from tofjax import parallel, train
+from tofjax import parallel
+from tofjax.training import train
+from tofjax.models import toformer
 from tofjax.models.toformer import example_batch
 
 assert jax.device_count() == 4
@@ -28,7 +30,7 @@ config.batch_size = 4
 # neighbour indices here), and the reference init carries such swaps to the loss (3e-4). This test
 # is about the data-parallel step, not about ties.
 config.model.point_features = "scaled"
-model = train.build_model(config)
+model = toformer.build_model(config)
 # On the host: the step donates its state, which may alias the arrays it was put from.
 init = jax.device_get(train.create_train_state(jax.random.PRNGKey(0), config, model, 10))
 batch = example_batch(4, 32, 48, 64, seed=1, valid_points=50)  # padding points too

@@ -1,4 +1,4 @@
-"""Stopping and failing cleanly (tofjax.preemption, issue 23): SIGTERM / SIGINT save and exit with
+"""Stopping and failing cleanly (tofjax.training.preemption, issue 23): SIGTERM / SIGINT save and exit with
 status 75 and the rerun resumes bit for bit (one process and two), a second SIGINT stops at
 once, a killed peer or coordinator ends the survivors within --peer_timeout, a failed checkpoint
 write keeps the previous checkpoint, and an unreadable training file is one line (or, with
@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from standin import REPO, TinyNet, loader_fn_for, make_records, tiny_config
-from tofjax import checkpointing, preemption, train
+from tofjax.training import checkpointing, preemption, train
+from tofjax import errors
 from tofjax.logging_utils import read_jsonl
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -276,7 +277,7 @@ def _train_real(workdir, root, steps, **overrides):
 @pytest.mark.parametrize("how", ["truncated_png", "depth_of_another_size"])
 def test_unreadable_training_file_is_one_line_with_a_checkpoint(tiny_dataset, tmp_path, how):
     root, path = _broken_copy(tiny_dataset, tmp_path, how)
-    with pytest.raises(train.DataError) as err:
+    with pytest.raises(errors.DataError) as err:
         _train_real(tmp_path / "run", root, 6)
     msg = str(err.value)
     assert "\n" not in msg and path in msg and "(the batch of training step " in msg, msg
@@ -303,7 +304,7 @@ def test_max_unreadable_skips_and_counts(tiny_dataset, tmp_path):
 # -- seeds side by side, and a sweep --
 
 def test_seeds_side_by_side_stop_and_resume_bit_for_bit(tmp_path):
-    from tofjax import multiseed
+    from tofjax.training import multiseed
 
     records = make_records(8, 16, 24, 8)
     cfg = tiny_config(num_train_steps=6, checkpoint_every_steps=100)
@@ -324,7 +325,8 @@ def test_seeds_side_by_side_stop_and_resume_bit_for_bit(tmp_path):
 
 
 def test_a_sweep_stops_after_the_cell_at_hand_with_status_75(tmp_path, monkeypatch, capsys):
-    from tofjax import builders, sweep
+    from tofjax.data import loaders
+    from tofjax.studies import sweep
     from tofjax.commands import sweep as sweep_cmd
 
     trained = []
@@ -338,7 +340,7 @@ def test_a_sweep_stops_after_the_cell_at_hand_with_status_75(tmp_path, monkeypat
     monkeypatch.setattr(sweep, "train_cell", train_cell)
     monkeypatch.setattr(sweep, "evaluate_cell", lambda *args, **kwargs: {})
     monkeypatch.setattr(sweep, "check_inputs", lambda *args: None)
-    monkeypatch.setattr(builders, "num_split_samples", lambda *args: 0)
+    monkeypatch.setattr(loaders, "num_split_samples", lambda *args: 0)
     before = signal.getsignal(signal.SIGTERM)
     config = os.path.join(REPO, "experiments", "configs", "sweeps", "ablation.py")
     rc = sweep_cmd.main(["--config", config, "--workdir", str(tmp_path), "--config.rows=A", "--config.seeds=0,1",
@@ -354,7 +356,7 @@ def test_a_sweep_stops_after_the_cell_at_hand_with_status_75(tmp_path, monkeypat
 
 def test_more_unreadable_files_than_allowed_is_one_line_with_a_checkpoint(tiny_dataset, tmp_path):
     root, path = _broken_copy(tiny_dataset, tmp_path, "truncated_png")
-    with pytest.raises(train.DataError) as err:
+    with pytest.raises(errors.DataError) as err:
         _train_real(tmp_path / "run", root, 6, **{"data.max_unreadable": 0})
     assert path in str(err.value)
     # data.max_unreadable=1 with two broken files: the second is one too many.
@@ -365,7 +367,7 @@ def test_more_unreadable_files_than_allowed_is_one_line_with_a_checkpoint(tiny_d
     first = entries[int(np.random.default_rng([0, 0, 11]).permutation(len(entries))[0])]
     with open(os.path.join(root, first["rgb_name"]), "wb") as f:
         f.write(b"not a png")
-    with pytest.raises(train.DataError) as err:
+    with pytest.raises(errors.DataError) as err:
         _train_real(tmp_path / "run2", root, 6, **{"data.max_unreadable": 1})
     msg = str(err.value)
     assert "\n" not in msg and msg.startswith("2 unreadable training files, more than config.data.max_unreadable=1"), msg

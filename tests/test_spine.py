@@ -62,12 +62,57 @@ def test_every_model_field_is_a_config_field(capsys):
 def test_packaged_config_by_name_and_unknown_name(capsys):
     assert train_cmd.main(["--config", "nyu", "--print_config"]) == 0
     out = capsys.readouterr().out.splitlines()
-    assert "data.max_depth=10.0" in out and "model.max_depth=10.0" in out
+    assert "model.max_depth=10.0" in out and not any("data.max_depth" in line or "loss.max_depth" in line
+                                                    for line in out)
     assert train_cmd.main(["--config", "no_such_config", "--print_config"]) == 2
     assert "laser_tof" in capsys.readouterr().err  # the message lists the shipped configs
 
 
-def test_loader_clips_at_data_max_depth(tiny_dataset):
+def test_one_depth_range_the_models():
+    """model.max_depth alone: the loaders clip at it, a copy in data. or loss. is refused, and
+    older runs' equal copies are dropped when their config is read (a differing one is an error)."""
+    from tofjax.configs import laser_tof
+    from tofjax.data import loaders
+    from tofjax.training import checkpointing, train
+
+    config = laser_tof.get_config()
+    config.model.max_depth = 12.5
+    assert loaders.data_source_kwargs(config)["max_depth"] == 12.5
+    assert "max_depth" not in config.data and "max_depth" not in config.loss
+    config.data.max_depth = 12.5
+    with pytest.raises(errors.ConfigError, match="config.data.max_depth: the depth range is config.model.max_depth"):
+        train.validate_config(config)
+    del config.data["max_depth"]
+    saved = {"model": {"max_depth": 12.5}, "data": {"max_depth": 12.5, "root": "r"}, "loss": {"max_depth": 12.5}}
+    assert checkpointing.drop_removed_fields(saved, "ckpt") == {"model": {"max_depth": 12.5}, "data": {"root": "r"},
+                                                                 "loss": {}}
+    assert not [c for c in checkpointing.config_changes(
+        {**checkpointing._config_json(config), "data": {**config.data.to_dict(), "max_depth": 12.5}}, config)]
+    with pytest.raises(errors.CheckpointError, match="ckpt: written with loss.max_depth=40.0 but model.max_depth=12.5"):
+        checkpointing.drop_removed_fields({"model": {"max_depth": 12.5}, "loss": {"max_depth": 40.0}}, "ckpt")
+
+
+def test_no_depth_range_literal_outside_the_config():
+    """The 40 m default is written once, in tofjax.models.toformer.model_config(); the loader,
+    loss, inference and commands take the range as an argument (the simulators of the synthetic
+    data and the GT pipeline have their own, documented ranges)."""
+    import re
+
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tofjax")
+    found = []
+    for folder, _, files in os.walk(root):
+        for f in files:
+            path = os.path.join(folder, f)
+            rel = os.path.relpath(path, root)
+            if not f.endswith(".py") or rel.startswith(("groundtruth", "data/synthetic", "data/slam_sim")):
+                continue
+            for n, line in enumerate(open(path), 1):
+                if re.search(r"max_depth\b[^#\n]*\b40(\.0)?\b", line) and rel != os.path.join("models", "toformer.py"):
+                    found.append(f"{rel}:{n}: {line.strip()}")
+    assert not found, "\n".join(found)
+
+
+def test_loader_clips_at_its_max_depth(tiny_dataset):
     from tofjax.data.pipeline import make_loader
 
     def first(max_depth):
@@ -87,12 +132,12 @@ def test_augment_settings_come_from_the_config(tiny_dataset):
 
     with pytest.raises(errors.DataError, match="data.augment: unknown field"):
         make_loader(tiny_dataset, "train", batch_size=1, num_points=16, image_size=(48, 64), train=True,
-                    augment={"flip_probability": 1.0})
+                    augment={"flip_probability": 1.0}, max_depth=40.0)
     # No augmentation at all: a training sample's depth maps are those of the evaluation sample
     # of the same record (the colour goes through an HSV round trip even with zero jitter).
     off = {"flip_p": 0.0, "rotation_deg": 0.0, "brightness": 0.0, "contrast": 0.0, "saturation": 0.0,
            "hue": 0.0, "depth_noise_p": 0.0, "hole_p": 0.0}
-    kw = dict(batch_size=1, num_points=16, image_size=(48, 64), num_epochs=1)
+    kw = dict(batch_size=1, num_points=16, image_size=(48, 64), num_epochs=1, max_depth=40.0)
     train = next(iter(make_loader(tiny_dataset, "test", train=True, augment=off, drop_remainder=False, **kw)))
     plain = [b for b in make_loader(tiny_dataset, "test", **kw)]
     match = [np.array_equal(train["sparse_depth"], b["sparse_depth"]) and np.array_equal(train["gt"], b["gt"])
@@ -105,7 +150,7 @@ def test_inference_restores_only_the_model_variables(tmp_path):
     import jax.numpy as jnp
     import orbax.checkpoint as ocp
 
-    from tofjax import checkpointing
+    from tofjax.training import checkpointing
 
     manager = checkpointing.make_manager(str(tmp_path))
     state = {"step": jnp.int32(7), "params": {"w": jnp.arange(3.0)}, "batch_stats": {"m": jnp.ones(2)},

@@ -146,7 +146,7 @@ def test_a_missing_dataset_is_written_from_the_sweep_config(tmp_path):
 
 
 def test_paper_numbers_are_packaged_or_read_from_a_tables_file(shared_dir, tmp_path, capsys):
-    from tofjax import sweep
+    from tofjax.studies import sweep
 
     from tofjax.studies import paper
 
@@ -169,7 +169,7 @@ def test_paper_numbers_are_packaged_or_read_from_a_tables_file(shared_dir, tmp_p
 def test_a_cell_counts_as_finished_only_under_the_same_config_and_protocols(tmp_path):
     import json as json_
 
-    from tofjax import sweep
+    from tofjax.studies import sweep
 
     cfg = load_config("sweeps/ablation")
     cell = sweep.cell_config(cfg, "C", 2)
@@ -192,7 +192,7 @@ def test_a_cell_counts_as_finished_only_under_the_same_config_and_protocols(tmp_
 
 
 def test_slam_protocols_are_compared_seed_by_seed_on_the_same_checkpoints():
-    from tofjax import sweep
+    from tofjax.studies import sweep
 
     def stats(values):
         return {m: sweep._stats(values) for m in ("rmse", "mae", "rel")}
@@ -218,7 +218,7 @@ def test_slam_protocols_are_compared_seed_by_seed_on_the_same_checkpoints():
 def test_the_committed_study_rescores_from_its_cells():
     """The paired statistics recomputed from the committed study's cells (no retraining): the
     numbers an independent read found (issue 21)."""
-    from tofjax import sweep
+    from tofjax.studies import sweep
 
     with open(os.path.join(REPO, "experiments", "results", "ablation_synthetic_cpu.json")) as f:
         summary = sweep.rescore(json.load(f))
@@ -238,7 +238,7 @@ def test_the_committed_study_rescores_from_its_cells():
 
 
 def test_external_rows_are_read_from_json_or_csv_and_paired_by_seed(tmp_path):
-    from tofjax import sweep
+    from tofjax.studies import sweep
     from tofjax.errors import ConfigError
 
     shipped = sweep.load_external_row(sweep.resolve_external("ablation_torch_reference_F.json"))

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from standin import REPO, TinyNet, loader_fn_for, make_records, tiny_config
-from tofjax import train
+from tofjax.training import train
+from tofjax import errors
 from tofjax.logging_utils import read_jsonl
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -77,7 +78,7 @@ def test_nonfinite_step_is_skipped_or_stops(tmp_path):
     assert all(jax.tree.leaves(same_opt))  # moments and counts untouched by the skipped steps
     lr0 = float(train.learning_rate_fn(tiny_config(), 2)(0))
     assert [r["lr"] for r in rows] == pytest.approx([lr0, lr0])  # the rate applied, not step's
-    with pytest.raises(train.NonFiniteError, match="step 1: non-finite"):
+    with pytest.raises(errors.NonFiniteError, match="step 1: non-finite"):
         _train(tmp_path / "stop", 2, records=records, on_nonfinite="stop")
 
 

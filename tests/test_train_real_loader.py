@@ -4,7 +4,7 @@ state in the checkpoint), with the stand-in network to keep it fast."""
 import os
 
 from standin import TinyNet, tiny_config
-from tofjax import train
+from tofjax.training import train
 from tofjax.logging_utils import read_jsonl
 
 

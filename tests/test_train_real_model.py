@@ -6,7 +6,9 @@ import jax
 import numpy as np
 
 from standin import load_config
-from tofjax import parallel, train
+from tofjax import parallel
+from tofjax.training import train
+from tofjax.models import toformer
 from tofjax.models.toformer import example_batch
 
 
@@ -16,7 +18,7 @@ def test_train_step_is_finite_at_64x96_batch_1():
     config = load_config("laser_tof")
     config.data.height, config.data.width, config.data.num_points = 64, 96, 256
     config.batch_size = 1
-    model = train.build_model(config)
+    model = toformer.build_model(config)
     mesh = parallel.make_mesh()
     state = parallel.replicate(train.create_train_state(jax.random.PRNGKey(0), config, model, 10), mesh)
     step = train.make_train_step(model, config, 10, mesh)

@@ -20,6 +20,9 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 
 from tofjax.errors import ConfigError, UsageError
 
+# Seconds without a heartbeat after which jax.distributed declares a process dead (`--peer_timeout`).
+DEFAULT_PEER_TIMEOUT_S = 120
+
 
 def initialize(coordinator_address: str | None = None, num_processes: int | None = None,
                process_id: int | None = None, peer_timeout_s: int | None = None) -> None:
@@ -27,10 +30,9 @@ def initialize(coordinator_address: str | None = None, num_processes: int | None
     itself where it can (TPU pod slices, SLURM, ...); on CPU the collectives use gloo.
 
     peer_timeout_s: seconds without a heartbeat after which the coordination service declares a
-    process lost and ends the others (default preemption.DEFAULT_PEER_TIMEOUT_S). Must run
+    process lost and ends the others (default DEFAULT_PEER_TIMEOUT_S). Must run
     before anything touches a device. A single process without a cluster: no-op.
     """
-    from tofjax.preemption import DEFAULT_PEER_TIMEOUT_S
 
     timeout = int(peer_timeout_s if peer_timeout_s is not None else DEFAULT_PEER_TIMEOUT_S)
     if timeout < 1:

@@ -142,7 +142,7 @@ def test_show_sample_of_a_tof_only_folder(tiny_dataset, tmp_path, capsys):
 
 
 def test_slam_variants_for_the_slam_table(tiny_dataset, tmp_path):
-    from tofjax import evaluate
+    from tofjax.data import loaders
     from tofjax.data.pipeline import make_loader
     from standin import load_config
 
@@ -164,11 +164,11 @@ def test_slam_variants_for_the_slam_table(tiny_dataset, tmp_path):
     # The protocols read them; on a folder without them they say where the maps come from.
     cfg = load_config()
     cfg.data.root, cfg.data.height, cfg.data.width = str(out), 48, 64
-    batches = {p: next(iter(evaluate.make_eval_loader(cfg, "test", p, make_loader))) for p in ("tof_visual", "no_ba")}
+    batches = {p: next(iter(loaders.make_eval_loader(cfg, "test", p, make_loader))) for p in ("tof_visual", "no_ba")}
     assert not np.array_equal(batches["tof_visual"]["sparse_depth"], batches["no_ba"]["sparse_depth"])
-    assert evaluate.missing_inputs(cfg, "test", "shi_tomasi") is None
+    assert loaders.missing_inputs(cfg, "test", "shi_tomasi") is None
     cfg.data.root = tiny_dataset
-    assert "--slam_variants" in evaluate.missing_inputs(cfg, "test", "no_ba")
+    assert "--slam_variants" in loaders.missing_inputs(cfg, "test", "no_ba")
     assert cli(["make-data", "--out", str(tmp_path / "bad"), "--slam_variants", "superpoint"]) == 2
 
 

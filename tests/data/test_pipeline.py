@@ -6,7 +6,7 @@ import pytest
 from tofjax.data.livingroom import LivingRoomSource
 from tofjax.data.pipeline import make_dataset, make_loader
 
-KW = dict(batch_size=2, num_points=32, seed=1, shard_index=0, shard_count=1)
+KW = dict(batch_size=2, num_points=32, seed=1, shard_index=0, shard_count=1, max_depth=40.0)
 
 
 def take(ds, n):
@@ -134,13 +134,13 @@ def test_fit_crop_and_pad_to_multiples_of_16():
 
 def test_loader_at_any_size_with_fit(tmp_path):
     from tofjax.commands import make_data
-    from tofjax.data.laser_tof import DataError
+    from tofjax.errors import DataError
 
     root = str(tmp_path / "odd")
     assert make_data.main(["--out", root, "--sequences", "2", "--frames", "1", "--height", "40", "--width", "56",
                            "--quiet"]) == 0
     for fit, shape in (("crop", (32, 48)), ("pad", (48, 64))):
-        batch = next(iter(make_loader(root, "test", batch_size=1, num_points=16, fit=fit)))
+        batch = next(iter(make_loader(root, "test", batch_size=1, num_points=16, fit=fit, max_depth=40.0)))
         assert batch["rgb"].shape == (1, *shape, 3) and batch["gt"].shape == (1, *shape, 1)
     with pytest.raises(DataError, match=r"000000.png: 56x40 is not a multiple of 16.*--fit"):
-        next(iter(make_loader(root, "test", batch_size=1, num_points=16, fit="none")))
+        next(iter(make_loader(root, "test", batch_size=1, num_points=16, fit="none", max_depth=40.0)))

@@ -9,11 +9,12 @@ import h5py
 import numpy as np
 import pytest
 
-from tofjax.data.laser_tof import DataError, load_split, make_split, read_depth_png, read_entry
+from tofjax.errors import DataError
+from tofjax.data.laser_tof import load_split, make_split, read_depth_png, read_entry
 from tofjax.data.nyu import NyuSource
 from tofjax.data.pipeline import make_loader
 
-KW = dict(batch_size=1, num_points=16, seed=0, shard_index=0, shard_count=1, num_epochs=1)
+KW = dict(batch_size=1, num_points=16, seed=0, shard_index=0, shard_count=1, num_epochs=1, max_depth=40.0)
 
 
 @pytest.fixture
@@ -140,18 +141,18 @@ def test_nyu_through_the_loader_at_the_model_size(tmp_path):
                  rng.uniform(0.5, 8, (480, 640)).astype(np.float32))
     (tmp_path / "split.json").write_text(json.dumps({"train": ["a.h5", "b.h5"]}))
     b = next(iter(make_loader(str(tmp_path), "train", batch_size=2, num_points=500,
-                              data_format="nyu", image_size=(224, 304))))
+                              data_format="nyu", image_size=(224, 304), max_depth=40.0)))
     assert b["rgb"].shape == (2, 224, 304, 3) and b["gt"].shape == (2, 224, 304, 1)
     assert [(s > 0).sum() for s in b["sparse_depth"]] == [500, 500]
     assert b["point_mask"].all()
     # cy moved by the extra 2 rows cropped from 228 to 224 (and by the 304x228 centre crop).
     np.testing.assert_allclose(b["K"][0, 3], 253.736166 / 2 - (240 - 224) // 2, atol=1e-3)
-    one_line_error(lambda: make_loader(str(tmp_path), "train", batch_size=1, data_format="kitti"),
+    one_line_error(lambda: make_loader(str(tmp_path), "train", batch_size=1, data_format="kitti", max_depth=40.0),
                    "kitti")
 
 
 def test_loader_checks_the_configured_image_size(tiny_dataset):
-    it = iter(make_loader(tiny_dataset, "train", batch_size=1, num_points=16, image_size=(64, 96)))
+    it = iter(make_loader(tiny_dataset, "train", batch_size=1, num_points=16, image_size=(64, 96), max_depth=40.0))
     with pytest.raises(Exception) as exc:
         next(it)
     assert "the config expects 64x96" in str(exc.value) or "64x96" in repr(exc.value.__cause__)
@@ -160,20 +161,20 @@ def test_loader_checks_the_configured_image_size(tiny_dataset):
 def test_loader_uses_the_dataset_intrinsics(tiny_dataset, tmp_path):
     import shutil
 
-    b = next(iter(make_loader(tiny_dataset, "test", batch_size=1, num_points=16)))
+    b = next(iter(make_loader(tiny_dataset, "test", batch_size=1, num_points=16, max_depth=40.0)))
     written = json.load(open(os.path.join(tiny_dataset, "intrinsics.json")))
     np.testing.assert_allclose(b["K"][0], [written[k] for k in ("fx", "fy", "cx", "cy")], rtol=1e-6)
     other = tmp_path / "other"
     shutil.copytree(tiny_dataset, other)
     (other / "intrinsics.json").write_text(json.dumps(dict(written, fx=100.0, cx=30.0)))
-    b2 = next(iter(make_loader(str(other), "test", batch_size=1, num_points=16)))
+    b2 = next(iter(make_loader(str(other), "test", batch_size=1, num_points=16, max_depth=40.0)))
     assert b2["K"][0, 0] == 100.0 and b2["K"][0, 2] == 30.0
     # Back-projection follows: x = (u - cx) z / fx.
     p, m = b2["points"][0], b2["point_mask"][0]
     u, z = p[m, 1] + 320.0, p[m, 4]
     np.testing.assert_allclose(p[m, 2], (u - 30.0) * z / 100.0, rtol=1e-4, atol=1e-5)
     (other / "intrinsics.json").write_text("{}")
-    one_line_error(lambda: make_loader(str(other), "test", batch_size=1), "intrinsics.json")
+    one_line_error(lambda: make_loader(str(other), "test", batch_size=1, max_depth=40.0), "intrinsics.json")
 
 
 def test_more_bad_inputs(tmp_path, tiny_dataset):
@@ -181,4 +182,4 @@ def test_more_bad_inputs(tmp_path, tiny_dataset):
     one_line_error(lambda: NyuSource(str(tmp_path), str(tmp_path / "list.json"), "train"),
                    "list.json", "JSON object")
     one_line_error(lambda: make_loader(tiny_dataset, "test", batch_size=1, input_mode="tof_visual",
-                                       visual_keep_fraction=-0.25), "visual_keep_fraction")
+                                       visual_keep_fraction=-0.25, max_depth=40.0), "visual_keep_fraction")

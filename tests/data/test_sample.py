@@ -28,7 +28,7 @@ def test_subsample_is_keyed_and_empty_is_all_masked():
     c, _ = sparse_to_points(sparse, rgb, K, 100, np.random.default_rng([0, 8]))
     assert ma.all() and np.array_equal(a, b) and not np.array_equal(a, c)
     s = assemble_sample(np.zeros((48, 64, 3), np.uint8), np.zeros((48, 64)), np.ones((48, 64)), K, 16,
-                        np.random.default_rng(0))
+                        np.random.default_rng(0), max_depth=40.0)
     assert not s["point_mask"].any() and not s["points"].any() and s["sparse_depth"].shape == (48, 64, 1)
     assert s["gt"].shape == (48, 64, 1) and s["K"].dtype == np.float32 and s["rgb"].dtype == np.float32
 

@@ -7,7 +7,7 @@ from tofjax.mapping import occupancy as occ
 
 octomap = pytest.importorskip("octomap")
 
-from tofjax.mapping import octomap_check  # noqa: E402
+from tofjax.mapping import octomap_check
 
 
 def test_same_scans_same_voxels_as_an_octree():

@@ -8,6 +8,7 @@ import numpy as np
 
 from tofjax.models.branch3d import Branch3D
 from tofjax.models.toformer import example_batch, model_config
+from tofjax.ops import points as points_lib
 from tofjax.ops import scatter
 
 
@@ -31,7 +32,7 @@ def test_sparse_to_dense_writes_projected_points_into_their_cells_only():
 
     x3d, _ = branch.apply(variables, *args)
     assert x3d.shape == (1, 16, 16, 32)
-    pixels = np.asarray(scatter.point_pixels(batch["points"]))[0, :20]
+    pixels = np.asarray(points_lib.point_pixels(batch["points"]))[0, :20]
     occupied = np.zeros((16, 16), bool)
     occupied[pixels[:, 0] // 2, pixels[:, 1] // 2] = True
     nonzero = np.abs(np.asarray(x3d[0])).sum(-1) > 0
@@ -40,7 +41,7 @@ def test_sparse_to_dense_writes_projected_points_into_their_cells_only():
     # Projecting each point then summing per cell = projecting the summed (sparse) grid.
     _, state = branch.apply(variables, *args, capture_intermediates=True)
     desc = state["intermediates"]["linear4.1"]["__call__"][0]                 # (1, N, 64)
-    grid = scatter.jpp_pool(desc, scatter.point_pixels(batch["points"]),
+    grid = scatter.jpp_pool(desc, points_lib.point_pixels(batch["points"]),
                             jnp.asarray(batch["point_mask"]), (16, 16))
     p = variables["params"]
     w = p["conv7.0"]["kernel"][0, 0] @ p["conv7.1"]["kernel"][0, 0]           # (64, 32)

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tofjax.flops import paper_convention_counts
+from tofjax.models.flops import paper_convention_counts
 from tofjax.models.toformer import (ABLATION_ROWS, PAPER_GFLOPS_480x640, PAPER_PARAMETERS, ToFormer,
                                     ablation_row_of, example_batch, model_config)
 

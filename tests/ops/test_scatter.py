@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tofjax.ops.scatter import gather_at_pixels, jpp_pool, point_pixels
+from tofjax.ops.points import point_pixels
+from tofjax.ops.scatter import gather_at_pixels, jpp_pool
 
 
 def test_point_pixels_floor_with_reference_offsets():

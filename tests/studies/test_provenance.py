@@ -2,7 +2,7 @@
 
 import jax
 
-from tofjax import sweep
+from tofjax.studies import sweep
 from tofjax.studies.provenance import git_state, provenance
 
 

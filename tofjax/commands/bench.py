@@ -2,7 +2,7 @@
 
 Parameter count, FLOPs, compile time, latency and peak memory of one eval-mode forward pass
 (batch 1) per image size, printed as a table and written as JSON: `parameters` at the top level,
-per size `gflops_paper_convention` (the paper's way of counting, `tofjax.flops`), its
+per size `gflops_paper_convention` (the paper's way of counting, `tofjax.models.flops`), its
 `gflops_conv_linear` part (convolutions and linear layers only), `gmacs` (true multiply-adds of
 the jaxpr's convolutions and matmuls), `gflops` (XLA's cost analysis, which counts 2 per
 multiply-add plus element-wise work, after dead code is removed), compile time, latency, memory.
@@ -17,7 +17,8 @@ import json
 import os
 import time
 
-from tofjax.commands.common import UsageError, one_line_errors, parse
+from tofjax.errors import UsageError
+from tofjax.commands.common import one_line_errors, parse
 from tofjax.configs import CONFIG_DIR
 
 DEFAULT_CONFIG = os.path.join(CONFIG_DIR, "laser_tof.py")
@@ -50,7 +51,7 @@ def bench_size(model, variables, h: int, w: int, n: int, repeats: int) -> dict:
     from tofjax.models.toformer import example_batch
 
     batch = example_batch(1, h, w, n)
-    from tofjax.flops import count_macs, paper_convention_counts
+    from tofjax.models.flops import count_macs, paper_convention_counts
 
     forward = lambda v, b: model.apply(v, b, train=False)["pred"]  # noqa: E731
     t0 = time.perf_counter()
@@ -88,7 +89,7 @@ def main(argv: list[str]) -> int:
     sizes = _sizes(fv.sizes)
     import jax
 
-    from tofjax import train
+    from tofjax.models import toformer
     from tofjax.models.toformer import (
         PAPER_PARAMETERS,
         PAPER_GFLOPS_480x640,
@@ -96,15 +97,15 @@ def main(argv: list[str]) -> int:
     )
 
     config = fv.config
-    model = train.build_model(config)
+    model = toformer.build_model(config)
     # Parameter shapes do not depend on the image size: initialise once at the smallest size.
     h0, w0 = min(sizes, key=lambda s: s[0] * s[1])
     c0 = config.copy_and_resolve_references()
     c0.data.height, c0.data.width, c0.data.num_points = h0, w0, fv.points
-    variables = jax.jit(lambda k: model.init({"params": k}, train.dummy_batch(c0, 1), train=False))(jax.random.PRNGKey(0))
+    variables = jax.jit(lambda k: model.init({"params": k}, toformer.dummy_batch(c0, 1), train=False))(jax.random.PRNGKey(0))
     n_params = sum(x.size for x in jax.tree.leaves(variables["params"]))
     rows = [bench_size(model, variables, h, w, fv.points, fv.repeats) for h, w in sizes]
-    row = ablation_row_of(train.model_config_from(config))
+    row = ablation_row_of(toformer.model_config_from(config))
     paper = {"row": row, "gflops_480x640": PAPER_GFLOPS_480x640.get(row),
              "parameters": PAPER_PARAMETERS if row == "F" else None}
     result = {"parameters": int(n_params), "device": str(jax.devices()[0].device_kind),

@@ -7,7 +7,7 @@ name is accepted too (`--state-dict` == `--state_dict`), so older command lines 
 Errors print `tofjax <cmd>: error: <message>` on one line. Exit status: 0 success, 2 a usage or
 input error (nothing was written), 1 a check that ran and failed; training also 75 (stopped by
 SIGTERM / SIGINT with a checkpoint saved: rerun to resume) and 76 (a peer process was lost),
-see tofjax.preemption.
+see tofjax.training.preemption.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from typing import Callable, Sequence
 from absl import flags
 from ml_collections import config_flags
 
-from tofjax.errors import CheckFailed, TofjaxError, UsageError  # noqa: F401  (re-exported)
+from tofjax.errors import TofjaxError, UsageError
 
 
 
@@ -102,7 +102,7 @@ def parse(prog: str, argv: list[str], define: Callable[[flags.FlagValues], None]
     if with_config and fv.print_config:
         if not fv["config"].present:
             raise UsageError("--print_config needs --config")
-        from tofjax.checkpointing import flatten_config  # late: parsing stays cheap
+        from tofjax.training.checkpointing import flatten_config  # late: parsing stays cheap
 
         for key, value in flatten_config(fv.config.to_dict()):
             print(f"{key}={value!r}")  # the --config.FIELD=VALUE spelling, one field a line
@@ -162,7 +162,7 @@ def _config_fields(prog: str, fv: flags.FlagValues, argv: list[str], config_path
         config = fv.config
     except Exception as e:  # a config file that raises: say so in the help, not as a traceback
         return [("<error>", f"{config_path}: {type(e).__name__}: {str(e).strip().splitlines()[-1]}")]
-    from tofjax.checkpointing import flatten_config
+    from tofjax.training.checkpointing import flatten_config
 
     return flatten_config(config.to_dict() if hasattr(config, "to_dict") else dict(config))
 
@@ -254,7 +254,7 @@ def one_line_errors(prog: str):
             except _Finished:
                 return 0
             except TofjaxError as e:  # expected: one line; anything else keeps its traceback
-                from tofjax import preemption
+                from tofjax.training import preemption
 
                 if isinstance(e, preemption.Stopped):  # not an error: a requeue reruns the command
                     print(f"{prog}: {_first_line(e)}", file=sys.stderr, flush=True)

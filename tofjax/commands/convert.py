@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import os
 
-from tofjax.commands.common import UsageError, one_line_errors, parse, require
+from tofjax.errors import UsageError
+from tofjax.commands.common import one_line_errors, parse, require
 from tofjax.configs import CONFIG_DIR
 
 DEFAULT_CONFIG = os.path.join(CONFIG_DIR, "laser_tof.py")
@@ -30,14 +31,16 @@ def main(argv: list[str]) -> int:
     import jax
     import jax.numpy as jnp
 
-    from tofjax import checkpointing, parallel, train
+    from tofjax.training import checkpointing, train
+    from tofjax.models import toformer
+    from tofjax import parallel
     from tofjax.interop.torch_convert import convert_state_dict, load_state_dict
 
     config = fv.config
     if os.path.isdir(checkpointing.checkpoint_dir(fv.out)) and os.listdir(checkpointing.checkpoint_dir(fv.out)):
         raise UsageError(f"--out {fv.out}: already holds checkpoints; choose a new folder")
-    variables = convert_state_dict(load_state_dict(fv.torch), train.model_config_from(config), source=fv.torch)
-    model = train.build_model(config)
+    variables = convert_state_dict(load_state_dict(fv.torch), toformer.model_config_from(config), source=fv.torch)
+    model = toformer.build_model(config)
     mesh = parallel.make_mesh()
     target = train.abstract_train_state(config, model, 1, mesh)
     params = jax.tree.map(lambda t, v: jnp.asarray(v, t.dtype), target.params, variables["params"])

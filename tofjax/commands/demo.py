@@ -12,7 +12,8 @@ from __future__ import annotations
 import json
 import os
 
-from tofjax.commands.common import UsageError, one_line_errors, parse, require
+from tofjax.errors import UsageError
+from tofjax.commands.common import one_line_errors, parse, require
 from tofjax.configs import CONFIG_DIR
 
 DEMO_CONFIG = os.path.join(CONFIG_DIR, "synthetic_demo.py")  # shipped with the package
@@ -32,7 +33,7 @@ def _define(fv):
 
 def _plot_training(workdir: str, path: str) -> bool:
     from tofjax.logging_utils import read_jsonl
-    from tofjax.report import plt
+    from tofjax.evaluation.report import plt
 
     rows = read_jsonl(os.path.join(workdir, "train.jsonl"))
     val = read_jsonl(os.path.join(workdir, "val.jsonl")) if os.path.exists(os.path.join(workdir, "val.jsonl")) else []
@@ -61,7 +62,8 @@ def main(argv: list[str]) -> int:
         raise UsageError("--sequences must be at least 3 (train, val and test sequences)")
     import logging
 
-    from tofjax import evaluate, report, train
+    from tofjax.evaluation import evaluate, report
+    from tofjax.training import train
     from tofjax.commands import make_data
 
     logging.basicConfig(level=logging.WARNING)

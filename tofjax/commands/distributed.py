@@ -13,7 +13,7 @@ def define_flags(fv) -> None:
     flags.DEFINE_integer("num_processes", None, "processes in the run", flag_values=fv)
     flags.DEFINE_integer("process_id", None, "this process's index, 0 .. num_processes - 1",
                          flag_values=fv)
-    from tofjax.preemption import DEFAULT_PEER_TIMEOUT_S
+    from tofjax.parallel import DEFAULT_PEER_TIMEOUT_S
 
     flags.DEFINE_integer("peer_timeout", DEFAULT_PEER_TIMEOUT_S,
                          "several processes: seconds without a heartbeat after which a process counts "

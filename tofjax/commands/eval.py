@@ -19,9 +19,10 @@ from __future__ import annotations
 import sys
 
 from tofjax.commands import distributed
-from tofjax.commands.common import UsageError, one_line_errors, parse, require
+from tofjax.errors import UsageError
 
 
+from tofjax.commands.common import one_line_errors, parse, require
 def _define(fv):
     from absl import flags
 
@@ -50,12 +51,14 @@ def main(argv: list[str]) -> int:
     fv = parse("tofjax eval", argv, _define, doc=__doc__)
     require(fv, "workdir")
     distributed.initialize(fv)
-    from tofjax import evaluate, parallel, report
+    from tofjax.evaluation import evaluate, report
+    from tofjax.data import loaders
 
-    protocols = list(evaluate.PROTOCOLS) if fv.protocol == "all" else [p.strip() for p in fv.protocol.split(",")]
+    from tofjax import parallel
+    protocols = list(loaders.PROTOCOLS) if fv.protocol == "all" else [p.strip() for p in fv.protocol.split(",")]
     for p in protocols:
-        if p not in evaluate.PROTOCOLS:
-            raise UsageError(f"--protocol {p!r}: use one of {', '.join(evaluate.PROTOCOLS)} or all")
+        if p not in loaders.PROTOCOLS:
+            raise UsageError(f"--protocol {p!r}: use one of {', '.join(loaders.PROTOCOLS)} or all")
     extra = () if fv.baselines in ("", "none") else tuple(b.strip() for b in fv.baselines.split(","))
     summary = evaluate.evaluate_workdir(
         fv.workdir, split=fv.split, protocols=protocols, checkpoint=fv.checkpoint, data_root=fv.data_root,

@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import os
 
-from tofjax.commands.common import UsageError, one_line_errors, parse, require
+from tofjax.errors import UsageError
 
 
+from tofjax.commands.common import one_line_errors, parse, require
 def _define(fv):
     from absl import flags
 
@@ -62,12 +63,12 @@ def _weights(fv):
     from tofjax.models.toformer import model_config
 
     if fv.workdir:
-        from tofjax import train
-        from tofjax.evaluate import load_checkpoint
+        from tofjax.models import toformer
+        from tofjax.inference import load_checkpoint
 
         config, _, variables, step = load_checkpoint(fv.workdir, fv.checkpoint)
         source = {"kind": "workdir", "path": os.path.abspath(fv.workdir), "checkpoint": fv.checkpoint, "step": step}
-        return train.model_config_from(config), variables, source
+        return toformer.model_config_from(config), variables, source
     cfg = model_config()
     if fv.state_dict:
         from tofjax.interop.torch_convert import load_reference_variables

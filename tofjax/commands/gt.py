@@ -18,7 +18,8 @@ import os
 
 import numpy as np
 
-from tofjax.commands.common import UsageError, one_line_errors, parse, require
+from tofjax.errors import UsageError
+from tofjax.commands.common import one_line_errors, parse, require
 from tofjax.errors import InputError
 from tofjax.groundtruth.io import read_map, read_poses, write_depth_png, write_ply
 from tofjax.groundtruth.occlusion import OCCLUSION_FILTERS, check_occlusion_filter

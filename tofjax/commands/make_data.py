@@ -21,7 +21,8 @@ import tempfile
 import cv2
 import numpy as np
 
-from tofjax.commands.common import UsageError, one_line_errors, parse, require
+from tofjax.errors import UsageError
+from tofjax.commands.common import one_line_errors, parse, require
 from tofjax.data.laser_tof import depth_to_png16, make_split, write_json, write_png
 from tofjax.data.slam_sim import SLAM_VARIANTS, SlamConfig, combine_tof_visual, simulate_visual_points
 from tofjax.data.synthetic import SCENE_KINDS, camera_trajectory, intrinsics_for_size, make_scene, render_frame

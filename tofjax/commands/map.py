@@ -25,8 +25,9 @@ import time
 import numpy as np
 
 from tofjax.errors import NonFiniteError
-from tofjax.commands.common import UsageError, one_line_errors, parse, require, warn
+from tofjax.errors import UsageError
 
+from tofjax.commands.common import one_line_errors, parse, require, warn
 PROG = "tofjax map"
 DEPTHS = ("tof", "tof_visual", "gt", "model")
 
@@ -126,9 +127,9 @@ def complete_depth(frames, workdir, checkpoint, fit, seed, progress):
     Crops change the frame's size and K; pads are removed from the prediction."""
     from tqdm.auto import tqdm
 
-    from tofjax.commands.predict import predictor, prepare
+    from tofjax.inference import predictor, prepare
     from tofjax.data.sample import assemble_sample
-    from tofjax.evaluate import load_checkpoint
+    from tofjax.inference import load_checkpoint
     from tofjax.logging_utils import compiling
 
     config, model, variables, step = load_checkpoint(workdir, checkpoint)
@@ -183,7 +184,8 @@ def main(argv: list[str]) -> int:
     require(fv, "data", "out")
     from tqdm.auto import tqdm
 
-    from tofjax.data.laser_tof import DataError, write_json, write_png
+    from tofjax.errors import DataError
+    from tofjax.data.laser_tof import write_json, write_png
     from tofjax.mapping import build, views
     from tofjax.mapping import occupancy as occ
     from tofjax.mapping.sequence import open_sequence

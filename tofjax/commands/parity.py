@@ -25,7 +25,8 @@ ties with the k-th distance within float32 rounding of the reference's formula (
 
 from __future__ import annotations
 
-from tofjax.commands.common import CheckFailed, UsageError, one_line_errors, parse, require
+from tofjax.errors import CheckFailed, UsageError
+from tofjax.commands.common import one_line_errors, parse, require
 from tofjax.interop.parity import KNN_KEYS, TENSORS, compare, io_to_batch, knn_agreement, load_io, run_model
 
 

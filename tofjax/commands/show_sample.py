@@ -15,7 +15,8 @@ import cv2
 import numpy as np
 
 from tofjax.commands.common import one_line_errors, parse, require
-from tofjax.data.laser_tof import DataError, visual_name, write_png
+from tofjax.errors import DataError
+from tofjax.data.laser_tof import visual_name, write_png
 from tofjax.data.pipeline import LaserToFSource
 
 PROG = "tofjax show-sample"

@@ -17,9 +17,10 @@ import logging
 import os
 import shlex
 
-from tofjax.commands.common import UsageError, one_line_errors, parse, require
+from tofjax.errors import UsageError
 
 
+from tofjax.commands.common import one_line_errors, parse, require
 def _define(fv):
     from absl import flags
 
@@ -35,7 +36,7 @@ def main(argv: list[str]) -> int:
     fv = parse("tofjax sweep", argv, _define, with_config=True, doc=__doc__)
     require(fv, "workdir")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from tofjax import sweep
+    from tofjax.studies import sweep
 
     command = shlex.join(["tofjax", "sweep", *argv])
     sweep.run_sweep(fv.config, fv.workdir, progress=fv.progress, command=command,

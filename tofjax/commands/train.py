@@ -9,7 +9,7 @@ Several processes: the same command in each with `--coordinator_address HOST:POR
 docs/SCALING.md.
 
 SIGTERM / SIGINT stop at the next step with a checkpoint: exit status 75, rerun the same
-command to resume. A lost peer process: 76 (`--peer_timeout`). See tofjax/preemption.py.
+command to resume. A lost peer process: 76 (`--peer_timeout`). See tofjax/training/preemption.py.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def main(argv: list[str]) -> int:
     require(fv, "workdir")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     distributed.initialize(fv)
-    from tofjax import preemption, train
+    from tofjax.training import preemption, train
 
     preemption.start_peer_watchdog(fv.peer_timeout, "tofjax train")  # several processes only
 

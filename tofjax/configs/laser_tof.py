@@ -35,9 +35,6 @@ def get_config() -> ml_collections.ConfigDict:
     # an error naming it and the step; N > 0 = up to N are replaced by the next readable record
     # and counted (train.jsonl's unreadable_files), one more is the error.
     d.max_unreadable = 0
-    # metres: sparse input and GT are clipped to this range by the loader, in training,
-    # evaluation and predict alike (keep it equal to model.max_depth and loss.max_depth).
-    d.max_depth = 40.0
     # Training-time augmentation (tofjax.data.augment.AugmentConfig, the reference's recipe):
     # flip, rotation, colour jitter, depth noise and holes. Evaluation never augments.
     d.augment = ml_collections.ConfigDict(dataclasses.asdict(AugmentConfig()))
@@ -62,9 +59,10 @@ def get_config() -> ml_collections.ConfigDict:
     o.decay_epochs = (28, 36, 48, 60, 72)  # 1-based epoch numbers as in the paper: lr halves after these
     o.decay_factor = 0.5
 
-    # Loss: L1 + L2 over valid GT with pred and gt clamped to max_depth, at three scales.
+    # Loss: L1 + L2 over valid GT with pred and gt clamped to model.max_depth, at three scales.
+    # (model.max_depth is the one depth range: the loader clips sparse input and GT to it, the
+    # loss clamps to it, and evaluation, predict and map read it from the checkpoint's config.)
     c.loss = lo = ml_collections.ConfigDict()
-    lo.max_depth = 40.0  # metres
     lo.l1_weight = 1.0
     lo.l2_weight = 1.0
     # (first 0-based epoch, w_full, w_half, w_quarter): epochs 1-60, 61-75, 76+ of the paper.

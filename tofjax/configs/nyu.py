@@ -21,7 +21,5 @@ def get_config():
     c.data.width = 304
     c.data.num_points = 500  # the 500 uniform samples are also the only sparse input
     c.data.input_mode = "tof"  # the 500 uniform GT samples are the only sparse input
-    c.data.max_depth = 10.0  # metres, indoors
-    c.model.max_depth = 10.0
-    c.loss.max_depth = 10.0
+    c.model.max_depth = 10.0  # metres, indoors: the loader, the loss and evaluation read it
     return c

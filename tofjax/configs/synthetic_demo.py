@@ -18,7 +18,6 @@ def get_config():
     c.data.height = 64
     c.data.width = 96
     c.data.num_points = 256
-    c.model.max_depth = 40.0
     c.batch_size = 4
     c.eval_batch_size = 4
     c.num_epochs = 8

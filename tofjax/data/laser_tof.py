@@ -16,7 +16,7 @@ import os
 import cv2
 import numpy as np
 
-from tofjax.errors import DataError  # noqa: F401  (re-exported)
+from tofjax.errors import DataError
 
 SPLIT_KEYS = ("train", "val", "test")
 ENTRY_KEYS = ("rgb_name", "gt_name", "guide_name")

@@ -12,7 +12,8 @@ import os
 
 import numpy as np
 
-from tofjax.data.laser_tof import DataError, read_depth_png, read_rgb
+from tofjax.errors import DataError
+from tofjax.data.laser_tof import read_depth_png, read_rgb
 from tofjax.data.slam_sim import SlamConfig, simulate_visual_points
 from tofjax.data.tof_sim import tof_from_depth
 

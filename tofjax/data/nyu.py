@@ -14,9 +14,10 @@ import os
 import cv2
 import numpy as np
 
-from tofjax.data.laser_tof import SPLIT_KEYS, DataError, check_depth
+from tofjax.data.laser_tof import SPLIT_KEYS, check_depth
 
 # Kinect intrinsics of NYUv2 at 640x480 (fx, fy, cx, cy).
+from tofjax.errors import DataError
 NYU_K = np.array([518.857901, 519.469611, 325.582449, 253.736166])
 CROP_W, CROP_H = 304, 228
 

@@ -20,7 +20,8 @@ import numpy as np
 
 from tofjax.data.augment import AugmentConfig, augment
 from tofjax.data.fit import FIT_MODES, fit_maps, size_error
-from tofjax.data.laser_tof import VISUAL_FOLDER, DataError, load_split, read_entry
+from tofjax.data.laser_tof import VISUAL_FOLDER, load_split, read_entry
+from tofjax.errors import DataError
 from tofjax.data.sample import assemble_sample
 from tofjax.data.slam_sim import combine_tof_visual
 from tofjax.data.synthetic import intrinsics_for_size
@@ -162,7 +163,7 @@ class ProcessRecord:
 
     def __init__(self, source, *, num_points: int, seed: int, train: bool, visual_keep_fraction: float,
                  augment_cfg: AugmentConfig | None, local_batch: int = 1, process_index: int = 0,
-                 process_count: int = 1, num_real: int | None = None, max_depth: float = 40.0,
+                 max_depth: float, process_count: int = 1, num_real: int | None = None,
                  max_unreadable: int = 0):
         self.source, self.num_points, self.seed, self.train = source, num_points, int(seed), train
         if not 0.0 <= float(visual_keep_fraction) <= 1.0:
@@ -250,11 +251,12 @@ def _shard(shard_index, shard_count):
     return int(shard_index), int(shard_count)
 
 
-def make_dataset(source, *, batch_size: int, num_points: int = 2000, seed: int = 0, train: bool = False,
+def make_dataset(source, *, batch_size: int, max_depth: float, num_points: int = 2000, seed: int = 0,
+                 train: bool = False,
                  visual_keep_fraction: float = 1.0, num_epochs: int | None = None, worker_count: int = 0,
                  drop_remainder: bool | None = None, shard_index: int | None = None,
                  shard_count: int | None = None, augment_cfg: AugmentConfig | None = None,
-                 read_threads: int = 2, start_batch: int = 0, max_depth: float = 40.0,
+                 read_threads: int = 2, start_batch: int = 0,
                  max_unreadable: int = 0) -> grain.IterDataset:
     """grain IterDataset of this process's batches from any source with __len__ and load(i).
 
@@ -297,7 +299,7 @@ def make_dataset(source, *, batch_size: int, num_points: int = 2000, seed: int =
     return ds.batch(batch_size, drop_remainder=drop)
 
 
-def make_loader(root: str, split: str, *, batch_size: int, num_points: int = 2000, seed: int = 0,
+def make_loader(root: str, split: str, *, batch_size: int, max_depth: float, num_points: int = 2000, seed: int = 0,
                 train: bool = False, input_mode: str = "tof", visual_keep_fraction: float = 1.0,
                 num_epochs: int | None = None, worker_count: int = 0, drop_remainder: bool | None = None,
                 split_file: str | None = None, data_format: str = "laser_tof",
@@ -310,7 +312,8 @@ def make_loader(root: str, split: str, *, batch_size: int, num_points: int = 200
     Yields dicts rgb (B,H,W,3), sparse_depth (B,H,W,1), points (B,N,8), point_mask (B,N) bool,
     gt (B,H,W,1), K (B,4), numpy float32. The iterator is checkpointable
     (`it.get_state()` / `it.set_state(state)`). augment: fields of AugmentConfig (training
-    only; config.data.augment).
+    only; config.data.augment). Sparse input and GT are clipped to max_depth metres (the
+    model's range, config.model.max_depth).
     """
     if augment is not None:
         unknown = sorted(set(augment) - set(AugmentConfig.__dataclass_fields__))
@@ -321,6 +324,6 @@ def make_loader(root: str, split: str, *, batch_size: int, num_points: int = 200
     src = make_source(root, split, data_format=data_format, input_mode=input_mode, split_file=split_file,
                       image_size=image_size, nyu_samples=nyu_samples, seed=seed, fit=fit,
                       visual_folder=visual_folder)
-    return make_dataset(src, batch_size=batch_size, num_points=num_points, seed=seed, train=train,
+    return make_dataset(src, batch_size=batch_size, max_depth=max_depth, num_points=num_points, seed=seed, train=train,
                         visual_keep_fraction=visual_keep_fraction, num_epochs=num_epochs,
                         worker_count=worker_count, drop_remainder=drop_remainder, **kwargs)

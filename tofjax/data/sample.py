@@ -1,15 +1,13 @@
 """Sample assembly: sparse depth -> fixed-size point set with a mask, multi-scale GT.
 
-Point features follow the reference: [v-240, u-320, x, y, z, r, g, b] with the constants
-240/320 at every resolution (the model recovers the pixel as floor(f+240), floor(f+320)),
-xyz the back-projection with K (metres, camera frame), rgb in [0,1] at that pixel.
+Point features are the reference's encoding, tofjax.ops.points (POINT_COLUMNS).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-V_OFFSET, U_OFFSET = 240.0, 320.0
+from tofjax.ops.points import POINT_COLUMNS, encode_points
 
 
 def sparse_to_points(sparse: np.ndarray, rgb: np.ndarray, K, num_points: int, rng: np.random.Generator):
@@ -26,15 +24,8 @@ def sparse_to_points(sparse: np.ndarray, rgb: np.ndarray, K, num_points: int, rn
         keep = np.sort(rng.choice(len(v), size=num_points, replace=False))
         v, u = v[keep], u[keep]
     n = len(v)
-    fx, fy, cx, cy = np.asarray(K, np.float64)
-    z = sparse[v, u].astype(np.float64)
-    pts = np.zeros((num_points, 8), np.float32)
-    pts[:n, 0] = v - V_OFFSET
-    pts[:n, 1] = u - U_OFFSET
-    pts[:n, 2] = (u - cx) / fx * z
-    pts[:n, 3] = (v - cy) / fy * z
-    pts[:n, 4] = z
-    pts[:n, 5:8] = rgb[v, u]
+    pts = np.zeros((num_points, len(POINT_COLUMNS)), np.float32)
+    pts[:n] = encode_points(v, u, sparse[v, u], K, rgb[v, u])
     mask = np.zeros(num_points, bool)
     mask[:n] = True
     return pts, mask
@@ -54,7 +45,7 @@ def multiscale_gt(gt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def assemble_sample(rgb: np.ndarray, sparse: np.ndarray, gt: np.ndarray, K, num_points: int,
-                    rng: np.random.Generator, max_depth: float = 40.0) -> dict:
+                    rng: np.random.Generator, *, max_depth: float) -> dict:
     """One sample of the CONTRACTS batch format (without the batch axis).
 
     rgb (H,W,3) uint8 or float in [0,1]; sparse, gt (H,W) metres. Returns rgb (H,W,3),

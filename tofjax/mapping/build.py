@@ -77,7 +77,7 @@ def save_grid(path: str, grid: occ.OccupancyGrid, spec: occ.GridSpec, params: oc
 
 def load_grid(path: str):
     """(OccupancyGrid, GridSpec, MapParams, the npz's other arrays as a dict) from save_grid's file."""
-    from tofjax.data.laser_tof import DataError
+    from tofjax.errors import DataError
 
     try:
         with np.load(path) as z:

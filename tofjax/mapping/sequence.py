@@ -19,8 +19,9 @@ import os
 import numpy as np
 
 from tofjax.errors import ConfigError
-from tofjax.data.laser_tof import DataError, read_depth_png, read_rgb
+from tofjax.errors import DataError
 
+from tofjax.data.laser_tof import read_depth_png, read_rgb
 LAYOUTS = ("laser_tof", "redwood")
 
 

@@ -25,7 +25,7 @@ from tofjax.errors import ConfigError
 from tofjax.models.initializers import Inits, dcn_offset_mask_bias, inits_for
 from tofjax.models.layers import (ENCODER_INITS, CoordAtt, batch_norm, compute_dtype, conv, dense,
                                   remat_mode, rematted)
-from tofjax.ops import graph, knn as knn_ops, sampling, scatter
+from tofjax.ops import graph, knn as knn_ops, points as point_encoding, sampling, scatter
 from tofjax.ops.reduce import max_reduce
 
 DCN_GROUPS = 4
@@ -34,15 +34,14 @@ DCN_GROUPS = 4
 def point_features(points: jax.Array, mode: str) -> jax.Array:
     """(B, N, 8) reference-format points -> (B, N, 8) features fed to the first EdgeConv.
 
-    "reference": as given, `[v-240, u-320, x, y, z, r, g, b]` (what converted weights expect).
-    "scaled": the pixel offsets divided by 240 and 320 so that they no longer dominate the kNN
-    distances (hundreds of pixels against metres); for models trained from scratch.
+    "reference": as encoded (tofjax.ops.points, what converted weights expect). "scaled": the
+    pixel columns divided by their offsets so that they no longer dominate the kNN distances
+    (hundreds of pixels against metres); for models trained from scratch.
     """
     if mode == "reference":
         return points
     if mode == "scaled":
-        scale = jnp.array([1 / 240.0, 1 / 320.0, 1, 1, 1, 1, 1, 1], points.dtype)
-        return points * scale
+        return point_encoding.scaled_point_features(points)
     raise ConfigError(f"model.point_features: unknown mode {mode!r} (use 'reference' or 'scaled')")
 
 
@@ -110,7 +109,7 @@ class Branch3D(nn.Module):
         inits = inits_for(cfg, "encoder")  # the reference's _init_weights covers the 3D branch
         f2d = conv(24, 3, "preConv.0", dtype=dtype, inits=inits)(enc_0)
         f2d = CoordAtt(inits=inits, name="preConv.1")(f2d, train)
-        pixels = scatter.point_pixels(points)
+        pixels = point_encoding.point_pixels(points)
         # Named scopes label the kernels' ops in profiles (experiments/bench_train.py).
         with jax.named_scope("point_gather"):
             f = jnp.concatenate([point_features(points, cfg.point_features),

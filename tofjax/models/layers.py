@@ -237,7 +237,7 @@ class Conv3x3Stride2(nn.Conv):
     `ops.image.conv3x3_stride2` (whose gradients stay on XLA:CPU's fast convolution path).
 
     An nn.Conv subclass with nn.Conv's own variable ("kernel", (3, 3, Cin, Cout), its init),
-    so weights, checkpoints and the per-layer cost counter (`tofjax.flops`) see a plain conv.
+    so weights, checkpoints and the per-layer cost counter (`tofjax.models.flops`) see a plain conv.
     """
 
     @nn.compact

@@ -19,6 +19,7 @@ from tofjax.models.encoder import Encoder
 from tofjax.models.initializers import SCHEMES, inits_for
 from tofjax.models.layers import COMPUTE_DTYPES, REMAT_MODES, compute_dtype, remat_mode
 from tofjax.models.spn import DySPN
+from tofjax.ops.points import encode_points
 
 
 def model_config() -> ml_collections.ConfigDict:
@@ -27,7 +28,7 @@ def model_config() -> ml_collections.ConfigDict:
     cfg.knn_k = 20               # neighbours per EdgeConv (the point itself included)
     cfg.knn_block_size = 0       # 0: dense (N, N) distances; >0: that many queries at a time
     cfg.max_depth = 40.0         # metres; input sparse depth is clamped to [0, max_depth]
-    cfg.point_features = "reference"  # "reference" [v-240, u-320, x, y, z, r, g, b] | "scaled"
+    cfg.point_features = "reference"  # "reference": tofjax.ops.points' encoding as it is | "scaled"
     # Ablation switches (rows in ABLATION_ROWS). Each False removes the named part: its
     # parameters do not exist and its work is not done.
     cfg.use_branch3d = True      # False: no 3D point branch; stage 0 runs on the 64 2D channels
@@ -141,8 +142,7 @@ def example_batch(batch_size: int, height: int, width: int, num_points: int,
     z = depth[np.arange(batch_size)[:, None], v, u, 0]
     rgb = rng.random((batch_size, height, width, 3)).astype(np.float32)
     colour = rgb[np.arange(batch_size)[:, None], v, u]
-    points = np.concatenate([np.stack([v - 240.0, u - 320.0, (u - width / 2) * z / width,
-                                       (v - height / 2) * z / width, z], -1), colour], -1)
+    points = encode_points(v, u, z, (width, width, width / 2, height / 2), colour)
     mask = np.arange(num_points)[None, :] < valid
     points = np.where(mask[..., None], points, 0.0).astype(np.float32)
     return {"rgb": rgb, "sparse_depth": sparse, "points": points,
@@ -190,3 +190,23 @@ class ToFormer(nn.Module):
             merged = {**enc, **dec}
             out["intermediates"] = {k: merged[k] for k in INTERMEDIATES if k in merged}
         return out
+
+
+def model_config_from(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """tofjax.models.toformer.model_config() with config.model's fields applied (unknown = error)."""
+    mcfg = model_config()
+    for key, value in config.model.items():
+        if key not in mcfg:
+            raise ConfigError(f"config.model.{key}: not a field of tofjax.models.toformer.model_config()")
+        mcfg[key] = value
+    return mcfg
+
+
+def build_model(config: ml_collections.ConfigDict) -> ToFormer:
+    """The ToFormer of a run's config (its `model` section over model_config()'s defaults)."""
+    return ToFormer(model_config_from(config))
+
+
+def dummy_batch(config: ml_collections.ConfigDict, batch_size: int = 1) -> dict[str, np.ndarray]:
+    """A well-formed batch of the configured shapes (CONTRACTS.md), for init and shape checks."""
+    return example_batch(batch_size, config.data.height, config.data.width, config.data.num_points)

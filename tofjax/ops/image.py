@@ -123,7 +123,7 @@ def conv_transpose_3x3_s2(x: jax.Array, kernel: jax.Array) -> jax.Array:
     b, h, w, _ = x.shape
     cout = kernel.shape[-1]
     nxt = (2, 0)  # taps (in[m], in[m + 1]) of an odd phase use W[2], W[0]
-    # The scope name marks the phases as one transposed convolution for tofjax.flops.
+    # The scope name marks the phases as one transposed convolution for tofjax.models.flops.
     with jax.named_scope(TRANSPOSED_CONV_SCOPE):
         p00 = _conv_same_stride1(x, kernel[1:2, 1:2], ((0, 0), (0, 0)))
         p01 = _conv_same_stride1(x, kernel[1:2][:, nxt], ((0, 0), (0, 1)))

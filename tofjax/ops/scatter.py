@@ -5,21 +5,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-# The reference stores a point's pixel as (v - 240, u - 320), constants at every resolution.
-REFERENCE_ROW_OFFSET = 240.0
-REFERENCE_COL_OFFSET = 320.0
-
-
-def point_pixels(points: jax.Array) -> jax.Array:
-    """(B, N, >=2) reference-format points -> (B, N, 2) int32 pixel (row v, column u).
-
-    `floor(p[0] + 240), floor(p[1] + 320)`, as the reference does at any resolution.
-    """
-    rows = jnp.floor(points[..., 0] + REFERENCE_ROW_OFFSET)
-    cols = jnp.floor(points[..., 1] + REFERENCE_COL_OFFSET)
-    return jnp.stack([rows, cols], axis=-1).astype(jnp.int32)
-
-
 def gather_at_pixels(image: jax.Array, pixels: jax.Array) -> jax.Array:
     """Read an image at integer pixels: (B, H, W, C), (B, N, 2) (row, col) -> (B, N, C).
 

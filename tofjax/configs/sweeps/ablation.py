@@ -25,7 +25,7 @@ def get_config():
     c.name = "ablation"
     c.rows = "A,B,C,D,E,F,F_sparse_to_dense"  # comma list of tofjax.models.toformer.ABLATION_ROWS
     c.seeds = "0,1,2"  # comma list; each seed: its own init, dropout and (trained alone) data order
-    # K > 1: K seeds of a row train in one vmapped step (tofjax.multiseed). They then share the
+    # K > 1: K seeds of a row train in one vmapped step (tofjax.training.multiseed). They then share the
     # first seed's data order, so the spread over seeds no longer includes the data order.
     c.seeds_in_parallel = 1
     c.reference_row = "A"  # the table's differences are to this row
@@ -40,19 +40,19 @@ def get_config():
     c.slurm = ml_collections.ConfigDict(dict(
         partition="", timeout_min=24 * 60, cpus_per_task=2, mem_gb=24.0, gpus_per_node=0, nodes=1,
         tasks_per_node=1, additional_parameters={}))  # additional: any other sbatch option, e.g. {"account": "x"}
-    # Protocols of tofjax.evaluate.PROTOCOLS scored for every row, and the SLAM table's for slam_rows
+    # Protocols of tofjax.evaluation.evaluate.PROTOCOLS scored for every row, and the SLAM table's for slam_rows
     # (shi_tomasi / no_ba need the maps of `make-data --slam_variants shi_tomasi,no_ba`).
     c.protocols = "tof_visual,tof"
     c.slam_rows = "F"
     c.slam_protocols = "tof_visual,shi_tomasi,no_ba,slam50,slam20,slam0"
-    c.baselines = "nearest,idw"  # classical fills scored beside the model (tofjax.baselines)
+    c.baselines = "nearest,idw"  # classical fills scored beside the model (tofjax.evaluation.baselines)
     c.eval_split = "test"
     c.eval_max_batches = -1  # -1: the whole split
     # The paper's numbers: "" = those packaged in tofjax.studies.paper (from PAPER_TABLES.md); or a
     # file laid out as PAPER_TABLES.md.
     c.paper_tables = ""
     # Rows trained elsewhere on the same batches, paired by seed with one of ours (comma list of
-    # files, tofjax.sweep.EXTERNAL_FORMAT; a bare name is looked up beside this config): the torch
+    # files, tofjax.studies.sweep.EXTERNAL_FORMAT; a bare name is looked up beside this config): the torch
     # reference's own-init runs of row F on this config's batches (its reference_runs README).
     c.external_rows = "ablation_torch_reference_F.json"
     # `tofjax make-data` arguments (without --out) that write train.data.root when it is missing;

@@ -11,7 +11,7 @@ matplotlib.use("Agg")  # files only; never needs a display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from tofjax import metrics  # noqa: E402
+from tofjax.evaluation import metrics
 
 
 def markdown_table(results: dict, title: str | None = None) -> str:

@@ -1,9 +1,10 @@
 """Training: the jitted data-parallel train step and the loop (flax imagenet style).
 
+`create_train_state`, `make_optimizer` and `learning_rate_fn` are the state and its AdamW;
 `train_and_evaluate(config, workdir)` is the whole run: build model and loader, restore the latest
 checkpoint in WORKDIR if any (exactly: weights, optimiser, step and data position), train with
 progress bar + JSONL/TensorBoard logs, validate, checkpoint, repeat. `run_training_loop` is the
-loop, shared with seeds side by side (tofjax.multiseed), whose state is K stacked seeds.
+loop, shared with seeds side by side (tofjax.training.multiseed), whose state is K stacked seeds.
 """
 
 from __future__ import annotations
@@ -14,27 +15,137 @@ import logging
 import os
 import sys
 import threading
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.api_util
-import jax.flatten_util
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
 
-from tofjax import checkpointing, losses, parallel, preemption
-from tofjax.builders import (  # noqa: F401  (re-exported: train.build_model etc. as before)
-    TrainState, abstract_train_state, build_model, create_train_state, data_source_kwargs,
-    default_loader_fn, dummy_batch, learning_rate_fn, make_optimizer, model_config_from,
-    num_train_samples, resolve_steps_per_epoch, train_state_from_variables)
-from tofjax.builders import make_train_loader
-from tofjax.errors import ConfigError, DataError, NonFiniteError  # noqa: F401  (re-exported)
-from tofjax.evaluate import eval_step  # noqa: F401  (re-exported)
-from tofjax.logging_utils import compiling
+from flax.training import train_state
+from jax import flatten_util
 
-log = logging.getLogger("tofjax.train")
+from tofjax import parallel
+from tofjax.data.loaders import make_train_loader, num_train_samples
+from tofjax.errors import ConfigError, DataError, NonFiniteError
+from tofjax.logging_utils import compiling
+from tofjax.models.toformer import build_model, dummy_batch
+from tofjax.training import checkpointing, losses, preemption
+from tofjax import errors
+
+log = logging.getLogger("tofjax.training.train")
+
+
+# -- the train state and its optimiser --
+
+class TrainState(train_state.TrainState):
+    """flax TrainState plus the BatchNorm running statistics (a separate, non-trained collection),
+    whose optimiser runs on all parameters as one flat vector.
+
+    `params` is the model's tree; `opt_state` is the optax state of `flat(params)`
+    (`jax.flatten_util.ravel_pytree`'s order), so AdamW's moments are two vectors of all 7.6 M
+    parameters. The update is a per-tensor AdamW's, element by element (to 1-2 ulp where XLA's
+    vectorised and scalar loops round a division differently, as jitted and eager optax do); a
+    per-tensor state costs a kernel or three per tensor and per moment (~2,000 of the train
+    step's ~6,500, and half its compile time on XLA:CPU: experiments/results/train_speed.md).
+    """
+
+    batch_stats: Any = None
+
+    @classmethod
+    def create(cls, *, apply_fn, params, tx, **kwargs):
+        # An int32 array, not flax's Python 0 (a weakly typed int32 once on the device): a restored
+        # step is a plain int32, and the train step compiled ahead (train.CompiledAhead) is
+        # found again only for the exact input types.
+        return cls(step=jnp.zeros((), jnp.int32), apply_fn=apply_fn, params=params, tx=tx,
+                   opt_state=init_optimizer(tx, params), **kwargs)
+
+    def apply_gradients(self, *, grads, **kwargs):
+        """One optimiser step on flat(params) with flat(grads); other fields from kwargs."""
+        flat_params, unravel = flatten_util.ravel_pytree(self.params)
+        updates, opt_state = self.tx.update(flatten_util.ravel_pytree(grads)[0], self.opt_state, flat_params)
+        return self.replace(step=self.step + 1, params=unravel(optax.apply_updates(flat_params, updates)),
+                            opt_state=opt_state, **kwargs)
+
+
+def init_optimizer(tx: optax.GradientTransformation, params) -> Any:
+    """The optimiser state of a TrainState: `tx` initialised on the flat parameter vector."""
+    return tx.init(flatten_util.ravel_pytree(params)[0])
+
+
+def learning_rate_fn(config: ml_collections.ConfigDict, steps_per_epoch: int) -> Callable:
+    """lr(step) for the 0-based optimiser step: warm-up over `warmup_epochs`, then x decay_factor
+    after each of `decay_epochs` (1-based paper epochs: "x0.5 at 28" acts from epoch 29 on).
+
+    optim.schedule "reference" (the default; what the paper trained with, main.py + MultiStepLR
+    of the torch reference): with S warm-up steps, step s < S uses lr * (s + 1) / (S + 1); after
+    warm-up the rate stays at the last warm-up value lr * S / (S + 1) (MultiStepLR scales the
+    rate it finds), halved at each decay epoch. "linear_warmup": lr * (s + 1) / S up to the full
+    lr, then the same decays of lr.
+    """
+    o = config.optim
+    style = o.get("schedule", "reference")
+    if style not in ("reference", "linear_warmup"):
+        raise ConfigError(f"config.optim.schedule={style!r}: use 'reference' or 'linear_warmup'")
+    warmup = max(int(round(o.warmup_epochs * steps_per_epoch)), 1)
+    ramp_end = warmup + 1 if style == "reference" else warmup
+    # numpy, not jnp: this closure outlives any trace it is first built in (eval_shape).
+    boundaries = np.asarray([int(e) * steps_per_epoch for e in o.decay_epochs] or [2**31 - 1])
+
+    def schedule(step):
+        s = jnp.asarray(step, jnp.float32)
+        ramp = jnp.minimum(s + 1.0, float(warmup)) / ramp_end  # step 0 already moves
+        passed = jnp.sum(s >= boundaries).astype(jnp.float32)
+        return o.learning_rate * ramp * o.decay_factor**passed
+
+    return schedule
+
+
+def create_train_state(rng: jax.Array, config: ml_collections.ConfigDict, model,
+                       steps_per_epoch: int) -> TrainState:
+    """Initialise model variables (jitted, on a dummy batch of the config's shapes) and AdamW."""
+    init = jax.jit(functools.partial(model.init, train=False))
+    variables = init({"params": rng}, dummy_batch(config, 1))
+    return train_state_from_variables(variables, config, model, steps_per_epoch)
+
+
+def make_optimizer(config: ml_collections.ConfigDict, steps_per_epoch: int) -> optax.GradientTransformation:
+    """AdamW as torch.optim.AdamW: decoupled decay lr * wd * p on every parameter (BN and
+    biases included), on the schedule of `learning_rate_fn`."""
+    o = config.optim
+    return optax.adamw(learning_rate=learning_rate_fn(config, steps_per_epoch), b1=o.b1, b2=o.b2,
+                       eps=o.eps, weight_decay=o.weight_decay)
+
+
+def train_state_from_variables(variables: dict, config, model, steps_per_epoch: int) -> TrainState:
+    """A fresh TrainState (step 0, new optimiser state) around given variables, e.g. converted
+    reference weights."""
+    return TrainState.create(apply_fn=model.apply, params=variables["params"],
+                             tx=make_optimizer(config, steps_per_epoch),
+                             batch_stats=variables.get("batch_stats", {}))
+
+
+def abstract_train_state(config, model, steps_per_epoch: int, mesh) -> TrainState:
+    """The TrainState's shapes/dtypes (replicated on `mesh`) without compiling the model init."""
+    shapes = jax.eval_shape(lambda k: create_train_state(k, config, model, steps_per_epoch),
+                            jax.random.PRNGKey(0))
+    rep = parallel.replicated(mesh)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep), shapes)
+
+
+def resolve_steps_per_epoch(config) -> int:
+    if config.steps_per_epoch > 0:
+        return int(config.steps_per_epoch)
+    n = num_train_samples(config)
+    if n < config.batch_size:
+        raise DataError(f"{config.data.root}/{config.data.train_split}: {n} samples, fewer than "
+                         f"config.batch_size={config.batch_size}")
+    return n // config.batch_size
+
+
+# -- the train step --
 
 
 
@@ -51,7 +162,7 @@ def compute_gradients(params, batch_stats, batch: dict, scale_weights: jax.Array
     def loss_fn(p):
         out, updates = model.apply({"params": p, "batch_stats": batch_stats}, batch, train=True,
                                    mutable=["batch_stats"], rngs={"dropout": dropout_key}, **extra)
-        loss, aux = losses.multiscale_loss(out, batch["gt"], scale_weights, loss_cfg.max_depth,
+        loss, aux = losses.multiscale_loss(out, batch["gt"], scale_weights, model.cfg.max_depth,
                                            loss_cfg.l1_weight, loss_cfg.l2_weight)
         return loss, (aux, updates["batch_stats"])
 
@@ -67,7 +178,7 @@ def apply_update(state: TrainState, loss: jax.Array, grads, new_stats) -> tuple[
     The gradient counts as non-finite when its sum of squares is: a NaN or an inf anywhere, or
     a norm beyond float32 (> 1.8e19), which no useful step has.
     """
-    squares = jnp.sum(jnp.square(jax.flatten_util.ravel_pytree(grads)[0]))
+    squares = jnp.sum(jnp.square(flatten_util.ravel_pytree(grads)[0]))
     finite = jnp.isfinite(loss) & jnp.isfinite(squares)
     updated = state.apply_gradients(grads=grads, batch_stats=new_stats)
     # Select per leaf rather than lax.cond so both branches stay one fused program.
@@ -107,12 +218,10 @@ def validate_config(config) -> None:
     parallel.local_batch_size(config.batch_size)  # and by the processes
     if config.on_nonfinite not in ("skip", "stop"):
         raise ConfigError(f"config.on_nonfinite={config.on_nonfinite!r}: use 'skip' or 'stop'")
-    if config.data.get("max_depth", config.model.max_depth) != config.model.max_depth:
-        log.warning("config.data.max_depth=%s differs from config.model.max_depth=%s",
-                    config.data.max_depth, config.model.max_depth)
-    if config.model.max_depth != config.loss.max_depth:
-        log.warning("config.model.max_depth=%s differs from config.loss.max_depth=%s",
-                    config.model.max_depth, config.loss.max_depth)
+    for section in ("data", "loss"):
+        if "max_depth" in config[section]:
+            raise ConfigError(f"config.{section}.max_depth: the depth range is config.model.max_depth alone "
+                              "(the loader and the loss read it from there); remove this field")
 
 
 def make_train_step(model, config, steps_per_epoch: int, mesh):
@@ -145,7 +254,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model
 
 
 def _train_and_evaluate(config, workdir: str, *, model, loader_fn, progress: bool, allow_config_change: bool):
-    from tofjax.evaluate import Evaluator
+    from tofjax.evaluation.evaluate import Evaluator
 
     validate_config(config)
     os.makedirs(workdir, exist_ok=True)
@@ -299,7 +408,7 @@ def run_training_loop(state, p_step, data_it, *, config: ml_collections.ConfigDi
     `manager` (checkpoints written with `config`) is waited for and closed at the end.
     Returns the final state.
 
-    SIGTERM / SIGINT (`tofjax.preemption`): at the next step boundary (several processes: the
+    SIGTERM / SIGINT (`tofjax.training.preemption`): at the next step boundary (several processes: the
     same step in all) a checkpoint of that step is saved, pending saves are waited for and
     preemption.Stopped is raised. A collective failing because another process is gone raises
     preemption.PeerLost; a training file that cannot be read, DataError naming it and the step
@@ -463,7 +572,7 @@ def check_resume_config(manager, config: ml_collections.ConfigDict, allow_config
         where = os.path.join(str(manager.directory), str(step))
         try:
             saved = checkpointing.read_config(manager, step)
-        except checkpointing.UnreadableCheckpointError:
+        except errors.UnreadableCheckpointError:
             continue  # restore_newest_intact says so and falls back
         checkpointing.check_compatible(saved, config, where)
         changes = checkpointing.config_changes(saved, config)
@@ -474,7 +583,7 @@ def check_resume_config(manager, config: ml_collections.ConfigDict, allow_config
         for field, old, new in changes:
             print(f"  {field}: {old!r} -> {new!r}", file=sys.stderr)
         if not allow_config_change:
-            raise checkpointing.CheckpointError(
+            raise errors.CheckpointError(
                 f"{where}: {len(changes)} config field(s) differ from the checkpoint's "
                 f"({', '.join(c[0] for c in changes)}); pass --allow_config_change to resume with them "
                 "anyway, or train into a new --workdir")
@@ -491,7 +600,7 @@ def restore_newest_intact(manager, target, make_iterator: Callable, config, work
         try:
             checkpointing.read_config(manager, step)
             state, step = checkpointing.restore(manager, step, target, data_it)
-        except checkpointing.UnreadableCheckpointError as e:
+        except errors.UnreadableCheckpointError as e:
             bad.append((step, str(e)))
             continue
         if bad:
@@ -503,7 +612,7 @@ def restore_newest_intact(manager, target, make_iterator: Callable, config, work
             manager.close()
             manager = checkpointing.make_manager(workdir, config.keep_checkpoints, config.keep_best)
         return manager, state, step, data_it
-    raise checkpointing.CheckpointError(
+    raise errors.CheckpointError(
         f"{manager.directory}: no intact checkpoint to resume from ({bad[0][1] if bad else 'none'}); "
         "move the checkpoints folder away to start afresh")
 

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tofjax.losses import VALID_EPS
+from tofjax.training.losses import VALID_EPS
 
 METRIC_NAMES = ("rmse", "mae", "irmse", "imae", "rel", "d1", "d2", "d3", "d102", "d105", "d110")
 # How each metric is shown: (column title, factor from the internal metres-based value).

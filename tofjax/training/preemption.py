@@ -44,8 +44,6 @@ from tofjax.errors import TofjaxError
 STOPPED_STATUS = 75
 # sysexits.h EX_PROTOCOL: another process of a multi-process run was lost; restart all of them.
 PEER_LOST_STATUS = 76
-# Seconds without a heartbeat after which jax.distributed declares a process dead (`--peer_timeout`).
-DEFAULT_PEER_TIMEOUT_S = 120
 
 
 class Stopped(TofjaxError):

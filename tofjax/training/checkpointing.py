@@ -19,7 +19,7 @@ import ml_collections
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as cm
 
-from tofjax.errors import CheckpointError, UnreadableCheckpointError  # noqa: F401  (re-exported)
+from tofjax.errors import CheckpointError, UnreadableCheckpointError
 
 ITEMS = ("state", "dataset", "config")
 # Config sections that fix the shapes or meaning of the saved arrays; a checkpoint written under
@@ -39,6 +39,9 @@ RESUME_FREE = frozenset({"name", "log_every_steps", "checkpoint_every_steps", "k
 # Fields added after checkpoints (and sweep cells) were written, with the value that behaves as
 # the code did before: a saved config without one is read as having that value.
 ADDED_FIELDS = {"data.max_unreadable": 0}
+# Fields of older configs that are gone: the depth range is model.max_depth alone (older runs
+# carried copies in data. and loss.; tofjax wrote them equal to the model's).
+REMOVED_FIELDS = ("data.max_depth", "loss.max_depth")
 
 
 
@@ -169,6 +172,9 @@ def config_changes(saved: dict, config: ml_collections.ConfigDict,
     for key, default in ADDED_FIELDS.items():  # written before the field existed: its default
         if key in new and key not in old:
             old[key] = default
+    for key in REMOVED_FIELDS:  # written while the field existed, equal to the model's range
+        if key not in new and key in old and old[key] == old.get("model.max_depth"):
+            del old[key]
     return [(k, old.get(k, absent), new.get(k, absent)) for k in sorted(set(old) | set(new))
             if k not in ignore and old.get(k, absent) != new.get(k, absent)]
 
@@ -266,6 +272,21 @@ def read_config(manager: ocp.CheckpointManager, step: int) -> dict:
     saved = dict(restored["config"])
     if isinstance(saved.get("model"), dict):
         saved["model"] = upgrade_legacy_model_section(saved["model"])
+    return drop_removed_fields(saved, where)
+
+
+def drop_removed_fields(saved: dict, where: str) -> dict:
+    """`saved` without REMOVED_FIELDS. A copy that disagreed with model.max_depth is an error: that
+    run clipped its data at another range than its model's, which tofjax no longer represents."""
+    model_range = (saved.get("model") or {}).get("max_depth")
+    for field in REMOVED_FIELDS:
+        section, key = field.split(".")
+        if isinstance(saved.get(section), dict) and key in saved[section]:
+            value = saved[section][key]
+            if model_range is not None and float(value) != float(model_range):
+                raise CheckpointError(f"{where}: written with {field}={value} but model.max_depth={model_range}; "
+                                      "tofjax now uses model.max_depth alone")
+            saved[section] = {k: v for k, v in saved[section].items() if k != key}
     return saved
 
 

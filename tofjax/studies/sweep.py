@@ -7,7 +7,7 @@ overridable), the evaluation protocols, and `seeds_in_parallel`. `run_sweep(conf
     WORKDIR/<row>/seed_<s>/          an ordinary `tofjax train` run folder, plus cell.json when
                                      the cell is finished (its config and scores)
     WORKDIR/<row>/seeds_<a>_<b>_..   with seeds_in_parallel > 1: the group's stacked checkpoints
-                                     while it trains (tofjax.multiseed)
+                                     while it trains (tofjax.training.multiseed)
     WORKDIR/results.{json,csv,md}    mean +- std over seeds per row and protocol, and the plot
     WORKDIR/results.png
 
@@ -81,7 +81,7 @@ def validation_protocols(config) -> list[str]:
 
 def protocols_of(config, row: str) -> list[str]:
     """The row's protocols: config.protocols, plus config.slam_protocols for the config.slam_rows."""
-    from tofjax.evaluate import PROTOCOLS
+    from tofjax.data.loaders import PROTOCOLS
 
     protocols = parse_list(config.protocols, "protocols")
     if row in parse_list(config.slam_rows, "slam_rows"):
@@ -115,7 +115,7 @@ def group_workdir(workdir: str, row: str, seeds) -> str:
 
 
 def total_steps(config) -> int:
-    from tofjax import train
+    from tofjax.training import train
 
     if config.num_train_steps > 0:
         return int(config.num_train_steps)
@@ -124,7 +124,7 @@ def total_steps(config) -> int:
 
 def trained_step(workdir: str) -> int | None:
     """The newest checkpoint step of a run folder, None if it has none."""
-    from tofjax import checkpointing
+    from tofjax.training import checkpointing
 
     if not os.path.isdir(checkpointing.checkpoint_dir(workdir)):
         return None
@@ -138,7 +138,7 @@ def trained_step(workdir: str) -> int | None:
 def finished_cell(workdir: str, config, protocols) -> dict | None:
     """cell.json of a cell finished under this very config with these protocols (and scored on
     validation: cells of an older tofjax are re-evaluated, not retrained), else None."""
-    from tofjax import checkpointing
+    from tofjax.training import checkpointing
 
     path = os.path.join(workdir, CELL_FILE)
     if not os.path.exists(path):
@@ -171,7 +171,7 @@ def _read_json(path: str, default=None):
 def train_cell(config, workdir: str, progress: bool) -> float:
     """Train (or resume) one cell alone; returns this call's wall seconds, also accumulated in
     WORKDIR/sweep_train_time.json (an interrupted process loses the part it did not record)."""
-    from tofjax import train
+    from tofjax.training import train
 
     start = time.perf_counter()
     try:
@@ -196,7 +196,7 @@ def _add_train_time(workdir: str, seconds: float, how: str, group: list | None =
 def evaluate_cell(workdir: str, config, protocols, sweep_config, split: str | None = None) -> dict:
     """Scores of the cell's final checkpoint on `split` (default sweep_config.eval_split):
     {protocol: {method: {metric: value}}} (internal units: metres, REL as a fraction)."""
-    from tofjax import evaluate
+    from tofjax.evaluation import evaluate
 
     methods = ("model",) + tuple(parse_list(sweep_config.baselines, "baselines"))
     summary = evaluate.evaluate_workdir(workdir, split=split or sweep_config.eval_split, protocols=protocols,
@@ -211,8 +211,8 @@ def evaluate_cell(workdir: str, config, protocols, sweep_config, split: str | No
 
 def check_inputs(config, rows) -> None:
     """Before any training: every protocol's inputs exist (one-line DataError otherwise)."""
-    from tofjax import evaluate
-    from tofjax.data.laser_tof import DataError
+    from tofjax.data import loaders
+    from tofjax.errors import DataError
 
     train_cfg = config.train
     if not os.path.isdir(train_cfg.data.root):
@@ -220,7 +220,7 @@ def check_inputs(config, rows) -> None:
                         "(write one with `tofjax make-data`)")
     needed = sorted({p for r in rows for p in protocols_of(config, r)})
     for p in needed:
-        reason = evaluate.missing_inputs(train_cfg, config.eval_split, p)
+        reason = loaders.missing_inputs(train_cfg, config.eval_split, p)
         if reason:
             raise DataError(f"protocol {p}: {reason}")
 
@@ -244,7 +244,7 @@ def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[
     preemption.Stopped ends the sweep); one that arrives between trainings stops the sweep
     after the cell at hand is evaluated and saved (preemption.Stopped as well). A rerun goes on.
     """
-    from tofjax import preemption
+    from tofjax.training import preemption
 
     launcher = config.get("launcher", "none")
     if launcher not in LAUNCHERS:
@@ -303,8 +303,9 @@ def launch_workers(config, workdir: str, *, say=None, command: str = "", prepare
 def _worker(config_json: str, workdir: str) -> dict:
     """One worker of launch_workers: the sweep's cells it can claim, then the tables if it
     finished last. Returns {"missing": [...]} or {"done": n}."""
-    from tofjax import cpu_flags, preemption
+    from tofjax import cpu_flags
 
+    from tofjax.training import preemption
     cpu_flags.apply()
     config = ml_collections.ConfigDict(json.loads(config_json))
     with preemption.stop_signals():
@@ -431,7 +432,8 @@ class _Claims:
 
 def _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, progress, index, n) -> None:
     """Train and score every cell of `rows` x `seeds` this worker can claim (`held`), in order."""
-    from tofjax import builders, preemption
+    from tofjax.data import loaders
+    from tofjax.training import preemption
     from tofjax.studies.provenance import provenance
 
     for row in rows:
@@ -479,7 +481,7 @@ def _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, pr
             # once per cell and chooses nothing (the final checkpoint, no selection).
             t_val = time.perf_counter()
             validation = (evaluate_cell(wd, cfg, validation_protocols(config), config, split=cfg.data.val_split)
-                          if builders.num_split_samples(cfg, cfg.data.val_split) else {})  # a dataset without a val split
+                          if loaders.num_split_samples(cfg, cfg.data.val_split) else {})  # a dataset without a val split
             validated = time.perf_counter() - t_val
             t_eval = time.perf_counter()
             scores = evaluate_cell(wd, cfg, protocols, config)
@@ -521,7 +523,7 @@ def _write_summary(config, workdir, rows, seeds, results, command, say, t0) -> d
 
 def _train_group(config, workdir: str, row: str, group: list[int], progress: bool) -> None:
     """Seeds `group` of `row` side by side; each seed's train time is the group's / len(group)."""
-    from tofjax import multiseed
+    from tofjax.training import multiseed
 
     start = time.perf_counter()
     if len(group) == 1:  # a group of one is an ordinary run
@@ -562,7 +564,7 @@ def row_cost(row: str, workdir: str) -> dict:
     costs = _read_json(path, {})
     key = f"{row}@{COST_SIZE[0]}x{COST_SIZE[1]}x{COST_SIZE[2]}"
     if key not in costs:
-        from tofjax.flops import model_cost
+        from tofjax.models.flops import model_cost
 
         cfg = model_config()
         cfg.update(ABLATION_ROWS[row])
@@ -658,7 +660,7 @@ def load_external_row(path: str) -> dict:
                                        for seed, v in by_seed.items()}
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"config.external_rows: {path}: not an external result file ({type(exc).__name__}: "
-                          f"{exc}); see tofjax.sweep.EXTERNAL_FORMAT") from None
+                          f"{exc}); see tofjax.studies.sweep.EXTERNAL_FORMAT") from None
     return out
 
 
@@ -966,7 +968,7 @@ def markdown(summary: dict) -> str:
               "paired t-test on these seeds finds with 80 % power at 5 % (two-sided, one comparison), "
               "at the observed paired spread; seeds to detect it: how many seeds that test would need "
               "for the observed mean difference. "
-              "GFLOPs in the paper's convention at 640x480 with 2000 points (tofjax.flops), whatever "
+              "GFLOPs in the paper's convention at 640x480 with 2000 points (tofjax.models.flops), whatever "
               "size was trained. Train s / seed: wall time of training; with seeds side by side the "
               "group's time divided by its seeds. Paper: PAPER_TABLES.md (LASER-ToF, 640x480, "
               "ToF&Visual input), not comparable in absolute value with a synthetic run.", ""]

@@ -21,28 +21,11 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
-from tofjax import baselines, checkpointing, metrics, parallel
-from tofjax.builders import abstract_train_state, build_model, data_source_kwargs, default_loader_fn
-from tofjax.errors import ConfigError
+from tofjax import inference, parallel
+from tofjax.data import loaders
+from tofjax.errors import ConfigError, DataError
+from tofjax.evaluation import baselines, metrics
 from tofjax.logging_utils import compiling
-
-# protocol -> (loader input_mode, visual_keep_fraction)
-PROTOCOLS = {
-    "tof": ("tof", 1.0),
-    "tof_visual": ("tof_visual", 1.0),
-    "slam50": ("tof_visual", 0.5),
-    "slam20": ("tof_visual", 0.2),
-    "slam0": ("tof_visual", 0.0),
-    "shi_tomasi": ("tof_visual", 1.0),
-    "no_ba": ("tof_visual", 1.0),
-}
-# Protocols that read their ToF&Visual maps from another folder than sparse_visual/.
-PROTOCOL_VISUAL_FOLDERS = {"shi_tomasi": "sparse_visual_shi_tomasi", "no_ba": "sparse_visual_no_ba"}
-
-
-# The evaluation inputs (point subsample, kept SLAM points) are drawn with this fixed seed, not the
-# training seed, so that models trained with different seeds are scored on the same inputs.
-EVAL_SEED = 0
 
 
 def eval_step(variables: dict, batch: dict, *, model, max_depth: float) -> dict:
@@ -53,57 +36,6 @@ def eval_step(variables: dict, batch: dict, *, model, max_depth: float) -> dict:
     per = metrics.per_sample_metrics(pred, batch["gt"], max_depth)
     sums, counts = jax.vmap(lambda p, g: metrics.rel_by_range(p[None], g[None], max_depth))(pred, batch["gt"])
     return {"pred": pred, "per_sample": per, "range_sums": sums, "range_counts": counts}
-
-
-def make_eval_loader(config, split: str, protocol: str, loader_fn: Callable | None = None,
-                     batch_size: int | None = None, source_overrides: dict | None = None):
-    """The deterministic (no augmentation, one epoch, no dropped remainder) loader of a split.
-
-    source_overrides replace entries of builders.data_source_kwargs(config), e.g.
-    {"image_size": None, "fit": "crop"} to take records of any size (see `any_size_source`).
-    """
-    if protocol not in PROTOCOLS:
-        raise ConfigError(f"unknown protocol {protocol!r}; known: {', '.join(PROTOCOLS)}")
-    input_mode, keep = PROTOCOLS[protocol]
-    loader_fn = loader_fn or default_loader_fn()
-    batch_size = parallel.local_batch_size(batch_size or config.eval_batch_size)  # this process's part
-    # Only the protocols of another SLAM name their folder, so stand-in loaders need not know it.
-    folder = {"visual_folder": PROTOCOL_VISUAL_FOLDERS[protocol]} if protocol in PROTOCOL_VISUAL_FOLDERS else {}
-    return loader_fn(config.data.root, split, batch_size=batch_size,
-                     num_points=config.data.num_points, seed=EVAL_SEED, train=False,
-                     input_mode=input_mode, visual_keep_fraction=keep, num_epochs=1,
-                     worker_count=config.data.worker_count, drop_remainder=False,
-                     **{**data_source_kwargs(config), **folder, **(source_overrides or {})})
-
-
-def any_size_source(config, fit: str = "none") -> dict:
-    """Loader overrides that evaluate records of any multiple of 16 (fit "none"), or of any size
-    centre-cropped / zero-padded to one (fit "crop" / "pad"), instead of only the config's size.
-
-    The network runs at any multiple of 16; only a batch must share one size. NYUv2 frames are
-    always cropped to the config's size.
-    """
-    return {"image_size": None, "fit": fit} if config.data.format == "laser_tof" else {}
-
-
-def missing_inputs(config, split: str, protocol: str) -> str | None:
-    """Why `protocol` cannot run on this split (e.g. "no sparse_visual map <path>"), or None."""
-    from tofjax.data.laser_tof import VISUAL_FOLDER, load_split, visual_name
-
-    input_mode, _ = PROTOCOLS[protocol]
-    folder = PROTOCOL_VISUAL_FOLDERS.get(protocol, VISUAL_FOLDER)
-    if input_mode != "tof_visual":
-        return None
-    if config.data.format != "laser_tof":
-        return f"{config.data.format} data has no visual-SLAM points"
-    root = config.data.root
-    entries = load_split(os.path.join(root, "split.json")).get(split, [])
-    for e in entries:
-        path = os.path.join(root, visual_name(e["guide_name"], folder))
-        if not os.path.exists(path):
-            hint = " (written by `tofjax make-data --slam_variants`)" if protocol in PROTOCOL_VISUAL_FOLDERS else ""
-            return f"no ToF&Visual map {path}{hint}"
-    return None
 
 
 class Evaluator:
@@ -138,7 +70,7 @@ class Evaluator:
                 raise ConfigError(f"unknown method {m!r}; known: model, {', '.join(baselines.BASELINES)}")
         if "model" in methods and (self.model is None or variables is None):
             raise ValueError("method 'model' needs a model and its variables")
-        loader = loader if loader is not None else make_eval_loader(self.config, split, protocol, self.loader_fn,
+        loader = loader if loader is not None else loaders.make_eval_loader(self.config, split, protocol, self.loader_fn,
                                                                     source_overrides=self.source_overrides)
         accs = {m: metrics.MetricAccumulator(self.max_depth) for m in methods}
         panels: dict[str, list] = {}
@@ -189,31 +121,6 @@ def _collect_panels(panels: dict, batch: dict, preds: dict, num_panels: int) -> 
             panels.setdefault(f"pred/{m}", []).append(np.asarray(p[j]))
 
 
-def load_checkpoint(workdir: str, checkpoint: str | int | None = None, mesh=None):
-    """Restore a run for inference -> (config, model, variables, step). Checks before it builds."""
-    if not os.path.isdir(workdir):
-        raise checkpointing.CheckpointError(f"{workdir}: no such workdir")
-    if not os.path.isdir(checkpointing.checkpoint_dir(workdir)):
-        raise checkpointing.CheckpointError(f"{workdir}: no checkpoints folder (train first)")
-    manager = checkpointing.make_manager(workdir, read_only=True)
-    step = checkpointing.resolve_step(manager, checkpoint)
-    config = ml_collections.ConfigDict(checkpointing.read_config(manager, step))
-    mesh = mesh or parallel.make_mesh()
-    model = build_model(config)
-    state = abstract_train_state(config, model, 1, mesh)
-    steps = list(manager.all_steps())
-    manager.close()
-    try:
-        variables = checkpointing.restore_variables(
-            workdir, step, {"params": state.params, "batch_stats": state.batch_stats})
-    except checkpointing.UnreadableCheckpointError as e:
-        others = sorted(s for s in steps if s != step)
-        if not others:
-            raise
-        raise checkpointing.UnreadableCheckpointError(
-            f"{e}; other checkpoints: steps {others} (choose one with --checkpoint STEP)") from e
-    return config, model, variables, step
-
 
 def evaluate_workdir(workdir: str, *, split: str = "test", protocols: Sequence[str] = ("tof",),
                      checkpoint: str | int | None = None, data_root: str | None = None,
@@ -228,17 +135,16 @@ def evaluate_workdir(workdir: str, *, split: str = "test", protocols: Sequence[s
     WORKDIR/eval/step_<k>)/<split>_<protocol>/. fit: None evaluates only records of the config's
     size; "none" / "crop" / "pad" any size (`any_size_source`).
     """
-    from tofjax import report
-    from tofjax.data.laser_tof import DataError
+    from tofjax.evaluation import report
 
     mesh = parallel.make_mesh()
     methods = ("model",) + tuple(m for m in methods if m != "model")
-    config, model, variables, step = load_checkpoint(workdir, checkpoint, mesh)
+    config, model, variables, step = inference.load_checkpoint(workdir, checkpoint, mesh)
     if data_root:
         config.data.root = data_root
     summary = {}
     for protocol in protocols:
-        reason = missing_inputs(config, split, protocol)
+        reason = loaders.missing_inputs(config, split, protocol)
         if reason and not skip_missing:
             raise DataError(f"protocol {protocol}: {reason}")
         if reason:
@@ -246,7 +152,7 @@ def evaluate_workdir(workdir: str, *, split: str = "test", protocols: Sequence[s
     if len(summary) == len(protocols):
         raise DataError(f"no protocol can run on split {split!r} of {config.data.root}: "
                         + "; ".join(f"{p}: {v['skipped']}" for p, v in summary.items()))
-    evaluator = Evaluator(config, model, mesh, source_overrides=None if fit is None else any_size_source(config, fit))
+    evaluator = Evaluator(config, model, mesh, source_overrides=None if fit is None else loaders.any_size_source(config, fit))
     out_dir = out_dir or os.path.join(workdir, "eval", f"step_{step}")
     for protocol in protocols:
         if protocol in summary:

@@ -29,8 +29,10 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from tofjax import checkpointing, parallel, train
-from tofjax.builders import make_train_loader
+from tofjax import parallel
+from tofjax.data.loaders import make_train_loader
+from tofjax.models import toformer
+from tofjax.training import checkpointing, train
 
 
 def seed_keys(seed: int) -> tuple[jax.Array, jax.Array]:
@@ -98,7 +100,7 @@ def train_seeds_in_parallel(config: ml_collections.ConfigDict, seeds: Sequence[i
     removed. Validation during training is not run (config.eval_every_epochs is ignored): the
     sweep evaluates every seed afterwards. Returns the stacked final TrainState.
 
-    The loader is a single run's (builders.make_train_loader of the first seed's config) and the
+    The loader is a single run's (loaders.make_train_loader of the first seed's config) and the
     loop is train.run_training_loop; only the state (stacked init), the step and the final
     unstacking are this module's.
     """
@@ -110,7 +112,7 @@ def train_seeds_in_parallel(config: ml_collections.ConfigDict, seeds: Sequence[i
     group_config = seed_config(config, seeds[0])  # the loader (data order) is the first seed's
     train.validate_config(group_config)
     mesh = parallel.make_mesh()
-    model = model if model is not None else train.build_model(group_config)
+    model = model if model is not None else toformer.build_model(group_config)
     spe = train.resolve_steps_per_epoch(group_config)
     os.makedirs(group_workdir, exist_ok=True)
     _write_group_note(group_workdir, seeds, seed_workdirs)
