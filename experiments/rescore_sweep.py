@@ -19,7 +19,7 @@ import json
 import os
 import sys
 
-from tofjax.studies import sweep
+from tofjax.studies import sweep, tables
 
 
 def main(argv=None) -> int:
@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     p.add_argument("results", help="a sweep's results.json")
     p.add_argument("--out", required=True, help="folder for results.{json,md,csv,png}")
     p.add_argument("--external", action="append", default=[],
-                   help="an external result file to pair with its row (tofjax.studies.sweep.EXTERNAL_FORMAT); repeatable")
+                   help="an external result file to pair with its row (tofjax.studies.tables.EXTERNAL_FORMAT); repeatable")
     args = p.parse_args(argv)
     try:
         with open(args.results, encoding="utf-8") as f:
@@ -39,14 +39,14 @@ def main(argv=None) -> int:
         print(f"rescore_sweep: {args.results}: no 'cells' to re-score", file=sys.stderr)
         return 2
     try:
-        summary["external_rows"] = [sweep.load_external_row(sweep.resolve_external(p)) for p in args.external]
+        summary["external_rows"] = [tables.load_external_row(tables.resolve_external(p)) for p in args.external]
     except ValueError as exc:
         print(f"rescore_sweep: {exc}", file=sys.stderr)
         return 2
     summary = sweep.rescore(summary)
     summary["rescored_from"] = os.path.relpath(args.results, args.out)
     os.makedirs(args.out, exist_ok=True)
-    paths = sweep.write_results(args.out, summary)
+    paths = tables.write_results(args.out, summary)
     print(f"rescore_sweep: wrote {', '.join(sorted(paths.values()))}")
     return 0
 

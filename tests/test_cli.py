@@ -319,20 +319,23 @@ def test_convert_torch_checkpoints_without_net_or_truncated(tmp_path, capsys, mo
     assert not (tmp_path / "conv").exists()
 
 
-def test_readme_your_own_camera_section_and_its_flags():
+def test_own_camera_doc_and_every_documented_flag():
     import importlib
 
     from absl import flags
 
     from tofjax.cli import COMMANDS
 
-    text = open(os.path.join(REPO, "README.md"), encoding="utf-8").read()
-    assert "## Your own camera" in text
-    section = text.split("## Your own camera", 1)[1].split("\n## ", 1)[0]
+    readme = open(os.path.join(REPO, "README.md"), encoding="utf-8").read()
+    assert "docs/OWN_CAMERA.md" in readme
+    section = open(os.path.join(REPO, "docs", "OWN_CAMERA.md"), encoding="utf-8").read()
     for word in ("millimetres", "intrinsics.json", "multiple of 16", "--fit", "tofjax convert",
                  "aligned", "synthetic"):
         assert word in section, word
-    # Every flag the README's command lines use exists.
+    # Every flag the command lines of the README and docs/ use exists.
+    docs = os.path.join(REPO, "docs")
+    text = readme + "".join(open(os.path.join(docs, f), encoding="utf-8").read() for f in sorted(os.listdir(docs))
+                            if f.endswith(".md"))
     commands = re.findall(r"^tofjax (\S+)(.*(?:\\\n.*)*)", text.replace("\r", ""), flags=re.M)
     assert len(commands) > 10
     for name, rest in commands:

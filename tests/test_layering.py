@@ -10,7 +10,8 @@ import pytest
 
 PACKAGE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tofjax")
 
-# Lowest first. A module belongs to the first layer with a prefix of its name.
+# Lowest first. A module belongs to the layer that names it, else to the first layer with a prefix
+# of its name.
 LAYERS = [
     # 0: building blocks without a model or a dataset
     ("tofjax.errors", "tofjax.cpu_flags", "tofjax.logging_utils", "tofjax.parallel", "tofjax.ops"),
@@ -18,7 +19,8 @@ LAYERS = [
     ("tofjax.models", "tofjax.data", "tofjax.training.losses", "tofjax.training.preemption",
      "tofjax.evaluation.metrics", "tofjax.evaluation.baselines"),
     # 2: what is built on the data and the network's variables
-    ("tofjax.groundtruth", "tofjax.training.checkpointing", "tofjax.evaluation.report"),
+    ("tofjax.groundtruth", "tofjax.training.checkpointing", "tofjax.evaluation.report",
+     "tofjax.data.synthetic_dataset"),  # (the dataset writer: its GT may be a reconstruction)
     # 3: a trained run, restored for prediction
     ("tofjax.inference",),
     # 4: evaluation, then training (which validates with it), then seeds side by side
@@ -54,8 +56,11 @@ ROOT_MODULES = {"tofjax", "tofjax.__main__", "tofjax.cli", "tofjax.cpu_flags", "
 def _layer(module: str) -> int:
     if module in DOCSTRING_PACKAGES:
         return 0
+    for i, prefixes in enumerate(LAYERS):  # a module named itself wins over its package's layer
+        if module in prefixes:
+            return i
     for i, prefixes in enumerate(LAYERS):
-        if any(module == p or module.startswith(p + ".") for p in prefixes):
+        if any(module.startswith(p + ".") for p in prefixes):
             return i
     raise AssertionError(f"{module} is in no layer of tests/test_layering.py: place it")
 

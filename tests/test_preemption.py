@@ -344,7 +344,7 @@ def test_a_sweep_stops_after_the_cell_at_hand_with_status_75(tmp_path, monkeypat
     before = signal.getsignal(signal.SIGTERM)
     config = os.path.join(REPO, "experiments", "configs", "sweeps", "ablation.py")
     rc = sweep_cmd.main(["--config", config, "--workdir", str(tmp_path), "--config.rows=A", "--config.seeds=0,1",
-                         "--config.make_data=", "--config.train.num_train_steps=2"])
+                         "--config.write_missing_data=false", "--config.train.num_train_steps=2"])
     err = capsys.readouterr().err
     assert rc == preemption.STOPPED_STATUS, err
     assert err.strip().splitlines()[-1] == ("tofjax sweep: stopped after cell [1/2] (row A seed 0) by SIGTERM; "

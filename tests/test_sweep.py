@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 
+import ml_collections
 import pytest
 
 from standin import REPO, load_config
@@ -121,43 +122,42 @@ def test_sweep_config_errors_are_one_line(tmp_path, capsys):
     assert err.count("\n") == 0 and "unknown row 'Q'" in err
     assert not (tmp_path / "data").exists()  # a bad sweep config writes no dataset
     assert sweep_cmd.main(["--config", SWEEP_CONFIG, "--workdir", str(tmp_path),
-                           f"--config.train.data.root={tmp_path / 'none'}", "--config.make_data="]) == 2
+                           f"--config.train.data.root={tmp_path / 'none'}", "--config.write_missing_data=false"]) == 2
     assert "no such folder" in capsys.readouterr().err
     assert sweep_cmd.main(["--config", SWEEP_CONFIG, "--workdir", str(tmp_path),
                            f"--config.train.data.root={tmp_path / 'none'}",
-                           "--config.make_data=--frames 2 --out elsewhere"]) == 2
-    assert "drop --out" in capsys.readouterr().err and not (tmp_path / "none").exists()
+                           "--config.make_data.frames=0"]) == 2
+    assert "config.make_data: need sequences >= 1, frames >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "none").exists()
 
 
 def test_a_missing_dataset_is_written_from_the_sweep_config(tmp_path):
-    """One command from scratch: the sweep writes its data with make-data, then uses it as is."""
-    from tofjax.commands import sweep as sweep_cmd
+    """One command from scratch: the sweep writes its data (a DatasetSpec), then uses it as is."""
+    from tofjax.studies import sweep
 
     cfg = load_config("sweeps/ablation")
     cfg.train.data.root = str(tmp_path / "data")
-    cfg.make_data = "--sequences 2 --frames 2 --height 32 --width 32 --slam_variants no_ba"
-    sweep_cmd.make_missing_data(cfg)
+    cfg.make_data = ml_collections.ConfigDict(dict(sequences=2, frames=2, height=32, width=32, slam_variants="no_ba"))
+    sweep.write_missing_data(cfg)
     split = json.loads((tmp_path / "data" / "split.json").read_text())
     assert len(split["train"]) == 2 and len(split["test"]) == 2
     assert (tmp_path / "data" / split["test"][0]["rgb_name"].split("/")[0] / "sparse_visual_no_ba").is_dir()
     stamp = (tmp_path / "data" / "split.json").stat().st_mtime_ns
-    sweep_cmd.make_missing_data(cfg)  # there now: left alone
+    sweep.write_missing_data(cfg)  # there now: left alone
     assert (tmp_path / "data" / "split.json").stat().st_mtime_ns == stamp
 
 
 def test_paper_numbers_are_packaged_or_read_from_a_tables_file(shared_dir, tmp_path, capsys):
-    from tofjax.studies import sweep
-
     from tofjax.studies import paper
 
     cfg = load_config("sweeps/ablation")
-    assert cfg.paper_tables == "" and sweep.paper_tables(cfg) == paper.tables()  # the packaged numbers
+    assert cfg.paper_tables == "" and paper.paper_tables(cfg) == paper.tables()  # the packaged numbers
     cfg.paper_tables = str(shared_dir / "reference" / "PAPER_TABLES.md")
-    assert sweep.paper_tables(cfg) == paper.tables()
+    assert paper.paper_tables(cfg) == paper.tables()
     cfg.paper_tables = str(tmp_path / "none.md")
-    assert sweep.paper_tables(cfg) == {} and "not found" in capsys.readouterr().err
+    assert paper.paper_tables(cfg) == {} and "not found" in capsys.readouterr().err
     cfg.paper_tables = ""
-    tables = sweep.paper_tables(cfg)
+    tables = paper.paper_tables(cfg)
     assert tables["ablation"]["F"] == {"rmse_mm": 924.07, "rel": 0.0501, "gflops": 507.49}
     assert tables["ablation"]["F_sparse_to_dense"]["rmse_mm"] == 974.32
     assert sorted(tables["ablation"]) == ["A", "B", "C", "D", "E", "F", "F_sparse_to_dense"]
@@ -192,24 +192,24 @@ def test_a_cell_counts_as_finished_only_under_the_same_config_and_protocols(tmp_
 
 
 def test_slam_protocols_are_compared_seed_by_seed_on_the_same_checkpoints():
-    from tofjax.studies import sweep
+    from tofjax.studies import tables
 
     def stats(values):
-        return {m: sweep._stats(values) for m in ("rmse", "mae", "rel")}
+        return {m: tables.seed_stats(values) for m in ("rmse", "mae", "rel")}
 
     slam = {"tof_visual": stats([2.0, 3.0, 2.5]), "no_ba": stats([2.2, 3.1, 2.45]),
             "slam0": stats([2.1, float("nan"), 2.6])}  # a non-finite score: no pairs, not shifted ones
-    paired = sweep.paired_differences(slam, "tof_visual", 3)
+    paired = tables.paired_differences(slam, "tof_visual", 3)
     assert list(paired) == ["no_ba"] and paired["no_ba"] == pytest.approx([0.2, 0.1, -0.05])
-    assert sweep.paired_differences({"no_ba": slam["no_ba"]}, "tof_visual", 3) == {}
-    assert sweep.paired_differences(slam, "tof_visual", 4) == {}  # a seed's reference score is missing
+    assert tables.paired_differences({"no_ba": slam["no_ba"]}, "tof_visual", 3) == {}
+    assert tables.paired_differences(slam, "tof_visual", 4) == {}  # a seed's reference score is missing
 
     summary = {"name": "s", "reference_row": "F", "rows": [], "baselines": {}, "seeds": [0, 1, 2],
                "slam": {"F": slam}, "slam_paired": {"F": paired},
                "paper_slam": {"ORB-SLAM3": {"protocol": "tof_visual", "rmse_mm": 924.07, "mae_mm": 379.06},
                               "no backend optimisation": {"protocol": "no_ba", "rmse_mm": 1068.61,
                                                           "mae_mm": 540.42}}}
-    md = sweep.markdown(summary)
+    md = tables.markdown(summary)
     assert "| no backend optimisation | no_ba | 2583.3 ± 464.6 | +200.0, +100.0, -50.0 |" in md
     assert "| ORB-SLAM3 | tof_visual | 2500.0 ± 500.0 | - |" in md
     assert "| - | slam0 | 2350.0 ± 353.6 | ? |" in md
@@ -218,7 +218,7 @@ def test_slam_protocols_are_compared_seed_by_seed_on_the_same_checkpoints():
 def test_the_committed_study_rescores_from_its_cells():
     """The paired statistics recomputed from the committed study's cells (no retraining): the
     numbers an independent read found (issue 21)."""
-    from tofjax.studies import sweep
+    from tofjax.studies import sweep, tables
 
     with open(os.path.join(REPO, "experiments", "results", "ablation_synthetic_cpu.json")) as f:
         summary = sweep.rescore(json.load(f))
@@ -233,28 +233,28 @@ def test_the_committed_study_rescores_from_its_cells():
     # Nothing of the ablation survives Holm with 3 seeds; the fills do.
     assert [c["claim"] for c in summary["claims"] if "family-wise" in c["verdict"]] == [
         "F beats idw fill", "F beats nearest fill"]
-    md = sweep.markdown(summary)
+    md = tables.markdown(summary)
     assert "| JPP helps (F better than F_sparse_to_dense) | yes | -134.1 [" in md
 
 
 def test_external_rows_are_read_from_json_or_csv_and_paired_by_seed(tmp_path):
-    from tofjax.studies import sweep
+    from tofjax.studies import sweep, tables
     from tofjax.errors import ConfigError
 
-    shipped = sweep.load_external_row(sweep.resolve_external("ablation_torch_reference_F.json"))
+    shipped = tables.load_external_row(tables.resolve_external("ablation_torch_reference_F.json"))
     assert shipped["paired_with"] == "F" and shipped["scores"]["tof_visual"]["1"]["rmse"] == 2.9451
     csv_file = tmp_path / "theirs.csv"
     csv_file.write_text("name,paired_with,protocol,seed,rmse,mae,rel\n"
                         "theirs,F,tof_visual,0,2.1,1.1,0.11\ntheirs,F,tof_visual,1,2.2,1.2,0.12\n"
                         "theirs,F,tof_visual,2,2.3,1.3,0.13\n")
-    theirs = sweep.load_external_row(str(csv_file))
+    theirs = tables.load_external_row(str(csv_file))
     assert theirs["scores"]["tof_visual"]["2"] == {"rmse": 2.3, "mae": 1.3, "rel": 0.13}
     bad = tmp_path / "bad.json"
     bad.write_text('{"name": "x", "scores": {}}')
     with pytest.raises(ConfigError, match=r"bad.json: not an external result file \(KeyError"):
-        sweep.load_external_row(str(bad))
+        tables.load_external_row(str(bad))
     with pytest.raises(ConfigError, match="no such file"):
-        sweep.load_external_row(str(tmp_path / "none.json"))
+        tables.load_external_row(str(tmp_path / "none.json"))
 
     # tofjax's F: 2.0, 2.05, 2.1 (seed 3 has no external score, so it is not paired)
     cells = [{"row": "F", "seed": s, "results": {"tof_visual": {"model": {"rmse": v, "mae": 1.0, "rel": 0.1}}}}

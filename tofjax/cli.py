@@ -1,8 +1,8 @@
 """The `tofjax` command: one subcommand per job, each implemented in its own module.
 
 Every target is a `main(argv: list[str]) -> int` that parses its own arguments, so the
-subcommands stay independent and importing this file stays cheap (jax loads lazily). All but
-parity parse with `tofjax.commands.common.parse`: underscore flag names (hyphens accepted),
+subcommands stay independent and importing this file stays cheap (jax loads lazily). All
+parse with `tofjax.commands.common.parse`: underscore flag names (hyphens accepted),
 `tofjax CMD: error: ...` on one line, exit status 2 for a usage or input error, 1 for a check
 that ran and failed. `tofjax CMD --help` lists a command's flags.
 """

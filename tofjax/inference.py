@@ -361,3 +361,37 @@ def predict_folders(workdir: str, *, input_path: str, out: str, checkpoint: str 
         warn(f"{far_pixels} sparse pixels in {far_frames} frames are beyond max depth {max_depth:g} m "
                    "and were clipped to it (units: the PNGs must hold millimetres)")
     return {"step": step, "frames": len(items), "sequences": len(jobs)}
+
+
+# -- frames of a sequence (tofjax map) --
+
+def complete_frames(frames: list[dict], workdir: str, *, checkpoint: str | int | None = "latest", fit: str = "none",
+                    seed: int = 0, progress: bool = True) -> int:
+    """Replace each frame's depth by the network's prediction from it (rgb + that depth), in place;
+    returns the checkpoint's step. Frames are dicts rgb (H,W,3), depth (H,W) metres, K (4,),
+    path. Crops change the frame's size and K; pads are removed from the prediction."""
+    from tqdm.auto import tqdm
+
+    from tofjax.data.sample import assemble_sample
+
+    config, model, variables, step = load_checkpoint(workdir, checkpoint)
+    max_depth, n_points = float(config.model.max_depth), int(config.data.num_points)
+    forward = predictor(model)
+    compiled = set()
+    for i, f in enumerate(tqdm(frames, desc="complete", unit="frame", disable=not progress)):
+        rgb, sparse, K, (_, _, oh, ow) = prepare(f["rgb"], f["depth"], f["K"], fit, f["path"])
+        sample = assemble_sample(rgb, sparse, np.zeros_like(sparse), K, n_points,
+                                 np.random.default_rng([seed, i]), max_depth=max_depth)
+        batch = {k: v[None] for k, v in sample.items()}
+        shape = batch["rgb"].shape
+        if shape in compiled:
+            pred = np.asarray(forward(variables, batch))[0, ..., 0]
+        else:
+            with compiling(f"the model for {shape[2]}x{shape[1]} images"):
+                pred = np.asarray(forward(variables, batch))[0, ..., 0]
+            compiled.add(shape)
+        if not np.all(np.isfinite(pred)):
+            raise NonFiniteError(f"{f['path']}: the network returned non-finite depth; nothing written")
+        f["depth"], f["K"] = (pred[:oh, :ow], f["K"]) if fit == "pad" else (pred, K)
+        f["rgb"] = None
+    return step

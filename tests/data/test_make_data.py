@@ -109,7 +109,7 @@ def test_non_empty_out_is_refused_or_replaced_whole(tmp_path, capsys):
 
 
 def test_show_sample_titles_never_overlap_at_96_px():
-    from tofjax.commands.show_sample import render_sample
+    from tofjax.data.preview import render_sample
 
     rng = np.random.default_rng(0)
     h, w = 48, 96

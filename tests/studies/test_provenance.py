@@ -2,7 +2,7 @@
 
 import jax
 
-from tofjax.studies import sweep
+from tofjax.studies import tables
 from tofjax.studies.provenance import git_state, provenance
 
 
@@ -25,7 +25,7 @@ def test_provenance_line_counts_commits_and_flags():
 
     cells = [{"provenance": {"train": [record("a" * 40, False, "")], "evaluate": record("a" * 40, False, "")}},
              {"provenance": {"train": [record("b" * 40, True, "-x")], "evaluate": record("a" * 40, False, "")}}]
-    line = sweep.provenance_line({"cells": cells})
+    line = tables.provenance_line({"cells": cells})
     assert "commits aaaaaaaaaa (3); bbbbbbbbbb dirty (1)" in line
     assert "XLA_FLAGS '' (3); '-x' (1)" in line and "over 2 cells" in line
-    assert sweep.provenance_line({"cells": [{"results": {}}]}).startswith("Provenance: not recorded")
+    assert tables.provenance_line({"cells": [{"results": {}}]}).startswith("Provenance: not recorded")

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import time
 
 from tofjax.errors import UsageError
 from tofjax.commands.common import one_line_errors, parse
@@ -44,74 +43,18 @@ def _sizes(text: str) -> list[tuple[int, int]]:
     return out
 
 
-def bench_size(model, variables, h: int, w: int, n: int, repeats: int) -> dict:
-    import jax
-    import numpy as np
-
-    from tofjax.models.toformer import example_batch
-
-    batch = example_batch(1, h, w, n)
-    from tofjax.models.flops import count_macs, paper_convention_counts
-
-    forward = lambda v, b: model.apply(v, b, train=False)["pred"]  # noqa: E731
-    t0 = time.perf_counter()
-    compiled = jax.jit(forward).lower(variables, batch).compile()
-    compile_s = time.perf_counter() - t0
-    macs = count_macs(forward, variables, batch)
-    paper = paper_convention_counts(forward, variables, batch)
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    mem = compiled.memory_analysis()
-    jax.block_until_ready(compiled(variables, batch))  # warm-up
-    times = []
-    for _ in range(max(repeats, 1)):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(variables, batch))
-        times.append(time.perf_counter() - t0)
-    peak = None
-    stats = jax.devices()[0].memory_stats() if hasattr(jax.devices()[0], "memory_stats") else None
-    if stats and "peak_bytes_in_use" in stats:
-        peak = int(stats["peak_bytes_in_use"])
-    elif mem is not None:  # CPU: XLA's static estimate of the program's buffers
-        peak = int(mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
-    return {"height": h, "width": w, "points": n, "gflops": float(cost.get("flops", float("nan"))) / 1e9,
-            "gmacs": macs["macs"] / 1e9, "gflops_paper_convention": paper["gflops"],
-            "gflops_conv_linear": 2 * paper["conv_linear"] / 1e9,
-            "compile_s": compile_s, "latency_ms": 1000 * float(np.median(times)), "peak_memory_mb": (peak or 0) / 2**20,
-            "memory_source": "device peak_bytes_in_use" if stats and "peak_bytes_in_use" in (stats or {}) else "XLA memory_analysis"}
-
-
 @one_line_errors("tofjax bench")
 def main(argv: list[str]) -> int:
     if not any(a == "--config" or a.startswith("--config=") for a in argv):
         argv = ["--config", DEFAULT_CONFIG] + list(argv)
     fv = parse("tofjax bench", argv, _define, with_config=True, doc=__doc__)
     sizes = _sizes(fv.sizes)
-    import jax
+    from tofjax.models.bench import benchmark_forward
 
-    from tofjax.models import toformer
-    from tofjax.models.toformer import (
-        PAPER_PARAMETERS,
-        PAPER_GFLOPS_480x640,
-        ablation_row_of,
-    )
-
-    config = fv.config
-    model = toformer.build_model(config)
-    # Parameter shapes do not depend on the image size: initialise once at the smallest size.
-    h0, w0 = min(sizes, key=lambda s: s[0] * s[1])
-    c0 = config.copy_and_resolve_references()
-    c0.data.height, c0.data.width, c0.data.num_points = h0, w0, fv.points
-    variables = jax.jit(lambda k: model.init({"params": k}, toformer.dummy_batch(c0, 1), train=False))(jax.random.PRNGKey(0))
-    n_params = sum(x.size for x in jax.tree.leaves(variables["params"]))
-    rows = [bench_size(model, variables, h, w, fv.points, fv.repeats) for h, w in sizes]
-    row = ablation_row_of(toformer.model_config_from(config))
-    paper = {"row": row, "gflops_480x640": PAPER_GFLOPS_480x640.get(row),
-             "parameters": PAPER_PARAMETERS if row == "F" else None}
-    result = {"parameters": int(n_params), "device": str(jax.devices()[0].device_kind),
-              "backend": jax.default_backend(), "paper": paper, "sizes": rows}
+    result = benchmark_forward(fv.config, sizes, fv.points, fv.repeats)
     with open(fv.out, "w", encoding="utf-8") as f:
         json.dump(result, f, indent=2)
+    paper, n_params, row = result["paper"], result["parameters"], result["paper"]["row"]
     against = []
     if paper["parameters"]:
         against.append(f"paper {paper['parameters']:,}")
@@ -123,7 +66,7 @@ def main(argv: list[str]) -> int:
     print("| size | points | GFLOPs (paper convention) | GFLOPs (XLA) | GMACs | compile [s] | latency [ms] "
           "| peak memory [MiB] |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
-    for r in rows:
+    for r in result["sizes"]:
         print(f"| {r['height']}x{r['width']} | {r['points']} | {r['gflops_paper_convention']:.2f} | "
               f"{r['gflops']:.2f} | {r['gmacs']:.2f} | {r['compile_s']:.1f} | {r['latency_ms']:.1f} | "
               f"{r['peak_memory_mb']:.0f} |")

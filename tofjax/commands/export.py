@@ -13,7 +13,6 @@ ONNX needs the onnx extra, IREE the iree extra (README, "Export").
 
 from __future__ import annotations
 
-import os
 
 from tofjax.errors import UsageError
 
@@ -43,52 +42,24 @@ def _define(fv):
                         "host = this machine's", flag_values=fv)
 
 
-def _underscored(argv: list[str]) -> list[str]:
-    """--state-dict=X -> --state_dict=X: the issue's hyphenated spelling for absl's names."""
-    out = []
-    for arg in argv:
-        if arg.startswith("--") and len(arg) > 2:
-            name, sep, value = arg[2:].partition("=")
-            arg = "--" + name.replace("-", "_") + sep + value
-        out.append(arg)
-    return out
-
-
 def _weights(fv):
     """-> (model config, variables, source record) from the one weights flag given."""
     given = [name for name in ("workdir", "state_dict") if fv[name].value] + (["random_init"] if fv.random_init else [])
     if len(given) != 1:
         raise UsageError("give exactly one of --workdir, --state-dict, --random-init"
                          + (f" (got {', '.join('--' + g.replace('_', '-') for g in given)})" if given else ""))
-    from tofjax.models.toformer import model_config
+    from tofjax.export.build import weights_for_export
 
-    if fv.workdir:
-        from tofjax.models import toformer
-        from tofjax.inference import load_checkpoint
-
-        config, _, variables, step = load_checkpoint(fv.workdir, fv.checkpoint)
-        source = {"kind": "workdir", "path": os.path.abspath(fv.workdir), "checkpoint": fv.checkpoint, "step": step}
-        return toformer.model_config_from(config), variables, source
-    cfg = model_config()
-    if fv.state_dict:
-        from tofjax.interop.torch_convert import load_reference_variables
-
-        try:
-            variables = load_reference_variables(fv.state_dict, cfg)
-        except ImportError as e:  # a .pt without torch installed
-            raise UsageError(str(e)) from None
-        return cfg, variables, {"kind": "state_dict", "path": os.path.abspath(fv.state_dict)}
-    import jax
-
-    from tofjax.models.toformer import ToFormer, example_batch
-
-    variables = jax.jit(ToFormer(cfg).init)(jax.random.key(fv.seed), example_batch(1, 32, 32, max(cfg.knn_k, 32)))
-    return cfg, variables, {"kind": "random_init", "seed": fv.seed}
+    try:
+        return weights_for_export(workdir=fv.workdir, checkpoint=fv.checkpoint, state_dict=fv.state_dict,
+                                  random_seed=fv.seed if fv.random_init else None)
+    except ImportError as e:  # a .pt without torch installed
+        raise UsageError(str(e)) from None
 
 
 @one_line_errors("tofjax export")
 def main(argv: list[str]) -> int:
-    fv = parse("tofjax export", _underscored(argv), _define)
+    fv = parse("tofjax export", argv, _define)
     require(fv, "format", "height", "width", "out")
     from tofjax import export as exported
     from tofjax.export import build

@@ -18,12 +18,11 @@ import os
 
 import numpy as np
 
-from tofjax.errors import UsageError
 from tofjax.commands.common import one_line_errors, parse, require
-from tofjax.errors import InputError
-from tofjax.groundtruth.io import read_map, read_poses, write_depth_png, write_ply
+from tofjax.errors import UsageError
+from tofjax.groundtruth.io import read_map, read_poses, write_gt_sequence
 from tofjax.groundtruth.occlusion import OCCLUSION_FILTERS, check_occlusion_filter
-from tofjax.groundtruth.pipeline import GT_DEFAULTS, gt_from_map, simulate_map
+from tofjax.groundtruth.pipeline import GT_DEFAULTS, gt_from_map, simulated_scene_map
 from tofjax.groundtruth.projection import check_pose
 
 PROG = "tofjax gt"
@@ -109,49 +108,21 @@ def _run(args) -> str:
         for i, pose in enumerate(poses):
             check_pose(pose, f"{args.poses}: pose {i}")
     else:
-        from tofjax.data.synthetic import (
-            SCENE_KINDS,
-            camera_trajectory,
-            intrinsics_for_size,
-            make_scene,
-        )
+        from tofjax.data.synthetic import intrinsics_for_size
 
-        if args.simulate not in SCENE_KINDS:
-            raise UsageError(f"--simulate: unknown scene kind {args.simulate!r}; choose from {list(SCENE_KINDS)}")
-        if args.frames < 1:
-            raise UsageError(f"--frames: must be >= 1, got {args.frames}")
         h = args.height if args.height is not None else 120
         w = args.width if args.width is not None else 160
         if h < 1 or w < 1:
             raise UsageError(f"--height/--width: image size must be >= 1, got {h} x {w}")
         K = _intrinsics(args.intrinsics, h, w)[0] if args.intrinsics else intrinsics_for_size(h, w)
-        scene = make_scene(args.simulate, args.seed)
-        poses = camera_trajectory(scene, args.frames, args.seed, step=args.step)
-        world = simulate_map(scene, poses, args.seed, points_per_second=args.points_per_second,
-                             scans_per_pose=args.scans_per_pose, range_noise=args.range_noise)
-        if len(world) == 0:
-            raise InputError(f"--simulate: no LiDAR returns in scene {args.simulate!r}")
+        world, poses = simulated_scene_map(args.simulate, args.frames, args.seed, step=args.step,
+                                           points_per_second=args.points_per_second,
+                                           scans_per_pose=args.scans_per_pose, range_noise=args.range_noise)
     gts = gt_from_map(world, poses, K, h, w, **filt)   # everything computed before writing
-
-    if stamps is not None:
-        names = [f"{t:.6f}" for t in stamps]
-    else:
-        names = [f"{i:06d}" for i in range(len(poses))]
-    for name, gt in zip(names, gts):
-        write_depth_png(os.path.join(args.out, "gt", f"{name}.png"), gt)
-    if args.simulate:
-        tmp = os.path.join(args.out, "poses.txt.tmp")
-        np.savetxt(tmp, poses.reshape(len(poses), 16), fmt="%.9f",
-                   header="camera-to-world 4x4 row-major per frame, metres, OpenCV camera axes")
-        os.replace(tmp, os.path.join(args.out, "poses.txt"))
-        if args.save_map:
-            if args.save_map.endswith(".npy"):
-                np.save(args.save_map, world.astype(np.float32))
-            else:
-                write_ply(args.save_map, world)
-    dens = float((gts > 0).mean())
+    write_gt_sequence(args.out, gts, stamps=stamps, poses=poses if args.simulate else None, world=world,
+                      map_path=args.save_map if args.simulate else None)
     return (f"tofjax gt: wrote {len(gts)} GT frames ({h}x{w}, {args.occlusion_filter} filter, "
-            f"mean density {dens:.3f}, {len(world)} map points) to {os.path.join(args.out, 'gt')}")
+            f"mean density {float((gts > 0).mean()):.3f}, {len(world)} map points) to {os.path.join(args.out, 'gt')}")
 
 
 @one_line_errors(PROG)

@@ -7,12 +7,9 @@ Sequences: a `tofjax make-data` sequence (color/, gt/, sparse/, sparse_visual/, 
 Redwood one such as ../shared/data/livingroom_seq (rgbd.match, odometry.log; ToF simulated from
 its depth, clipped at --tof_range).
 
-Writes DIR/grid.npz (log_odds, observed, states 0 unknown / 1 free / 2 occupied, voxel, origin_key,
-lower corner, params, poses), DIR/topdown.png (the heights within --band of the cameras' collapsed
-to a plan), DIR/slice.png (the voxel layer at --slice_height, default the mean camera height) and
-DIR/map.json (counts, bounds, timing); with --octomap also the same scans in an OctoMap OcTree
-and their voxel agreement in map.json. Frames and flags are checked before anything is computed;
-nothing is written on an error.
+Writes DIR/grid.npz, DIR/topdown.png, DIR/slice.png and DIR/map.json (tofjax.mapping.run, which
+does the work); with --octomap also the voxel agreement with an OctoMap OcTree of the same scans.
+Frames and flags are checked before anything is computed; nothing is written on an error.
 """
 
 from __future__ import annotations
@@ -20,16 +17,12 @@ from __future__ import annotations
 import math
 import os
 import sys
-import time
-
-import numpy as np
-
-from tofjax.errors import NonFiniteError
-from tofjax.errors import UsageError
 
 from tofjax.commands.common import one_line_errors, parse, require, warn
+from tofjax.errors import UsageError
+from tofjax.mapping.run import DEPTHS
+
 PROG = "tofjax map"
-DEPTHS = ("tof", "tof_visual", "gt", "model")
 
 
 def _define(fv):
@@ -122,72 +115,15 @@ def _frame_range(text, n):
     return idx
 
 
-def complete_depth(frames, workdir, checkpoint, fit, seed, progress):
-    """Replace each frame's depth by the network's prediction from it (rgb + that depth), in place.
-    Crops change the frame's size and K; pads are removed from the prediction."""
-    from tqdm.auto import tqdm
-
-    from tofjax.inference import predictor, prepare
-    from tofjax.data.sample import assemble_sample
-    from tofjax.inference import load_checkpoint
-    from tofjax.logging_utils import compiling
-
-    config, model, variables, step = load_checkpoint(workdir, checkpoint)
-    max_depth, n_points = float(config.model.max_depth), int(config.data.num_points)
-    forward = predictor(model)
-    compiled = set()
-    for i, f in enumerate(tqdm(frames, desc="complete", unit="frame", disable=not progress)):
-        rgb, sparse, K, (_, _, oh, ow) = prepare(f["rgb"], f["depth"], f["K"], fit, f["path"])
-        sample = assemble_sample(rgb, sparse, np.zeros_like(sparse), K, n_points,
-                                 np.random.default_rng([seed, i]), max_depth=max_depth)
-        batch = {k: v[None] for k, v in sample.items()}
-        shape = batch["rgb"].shape
-        if shape in compiled:
-            pred = np.asarray(forward(variables, batch))[0, ..., 0]
-        else:
-            with compiling(f"the model for {shape[2]}x{shape[1]} images"):
-                pred = np.asarray(forward(variables, batch))[0, ..., 0]
-            compiled.add(shape)
-        if not np.all(np.isfinite(pred)):
-            raise NonFiniteError(f"{f['path']}: the network returned non-finite depth; nothing written")
-        f["depth"], f["K"] = (pred[:oh, :ow], f["K"]) if fit == "pad" else (pred, K)
-        f["rgb"] = None
-    return step
 
 
-def octomap_agreement(frames, grid, spec, params, progress) -> dict:
-    """The scans in an OcTree, compared with the grid (tofjax.mapping.octomap_check)."""
-    from tqdm.auto import tqdm
-
-    from tofjax.mapping import occupancy as occ
-    from tofjax.mapping import octomap_check
-
-    tree = octomap_check.make_octree(spec, params)
-    t0 = time.perf_counter()
-    for f in tqdm(frames, desc="octomap", unit="frame", disable=not progress):
-        origin, pts, valid = (np.asarray(a) for a in occ.depth_rays(f["depth"], f["K"], f["pose"], params.stride))
-        octomap_check.insert_scan(tree, origin, pts[valid], params)
-    seconds = time.perf_counter() - t0
-    theirs, their_lo = octomap_check.octree_states(tree, spec, params)
-    ours = np.asarray(occ.classify(grid, params))
-    out = octomap_check.compare_states(ours, theirs)
-    both = (ours > 0) & (theirs > 0)
-    out["max_log_odds_difference"] = float(np.abs(np.asarray(grid.log_odds)[both] - their_lo[both]).max()) \
-        if both.any() else 0.0
-    out["octomap_insert_seconds"] = seconds
-    return out
 
 
 @one_line_errors(PROG)
 def main(argv: list[str]) -> int:
     fv = parse(PROG, argv, _define, doc=__doc__)
     require(fv, "data", "out")
-    from tqdm.auto import tqdm
-
-    from tofjax.errors import DataError
-    from tofjax.data.laser_tof import write_json, write_png
-    from tofjax.mapping import build, views
-    from tofjax.mapping import occupancy as occ
+    from tofjax.mapping.run import map_sequence
     from tofjax.mapping.sequence import open_sequence
 
     if fv.depth == "model":
@@ -207,56 +143,17 @@ def main(argv: list[str]) -> int:
         import_octomap()
     seq = open_sequence(fv.data, tof_range=fv.tof_range, seed=fv.seed)
     idx = _frame_range(fv.frames, len(seq))
-    up = _up(fv.up, seq.poses[idx])
-    spec = _bounds(fv.bounds, fv.voxel) if fv.bounds else None
-    inputs = fv.model_input if fv.depth == "model" else fv.depth
-    frames = [seq.load(i, inputs) for i in tqdm(idx, desc="read", unit="frame", disable=not fv.progress)]
-    for f in frames:
-        if f["depth"] is None:
-            raise DataError(f"{fv.data}: has no {inputs} depth")
-    summary = {"data": os.path.abspath(fv.data), "layout": seq.layout, "depth": fv.depth, "frames": len(frames),
-               "frame_names": [seq.names[i] for i in idx[:1] + idx[-1:]]}
-    if fv.depth == "model":
-        step = complete_depth(frames, fv.workdir, fv.checkpoint, fv.fit, fv.seed, fv.progress)
-        summary.update(workdir=os.path.abspath(fv.workdir), checkpoint_step=int(step), model_input=fv.model_input)
-    if spec is None:
-        spec = build.bounds_for_frames(frames, params, fv.voxel)
-    summary.update(grid_shape=list(spec.shape), voxel=spec.voxel, lower=spec.lower.tolist(), upper=spec.upper.tolist(),
-                   params={k: getattr(params, k) for k in params.__dataclass_fields__}, up_axis=list(up))
-    t0 = time.perf_counter()
-    bar = tqdm(total=len(frames), desc="map", unit="frame", disable=not fv.progress)
-    grid = build.build_map(frames, spec, params, bar)
-    states = np.asarray(occ.classify(grid, params))
-    bar.close()
-    summary["map_seconds"] = time.perf_counter() - t0
-    summary["voxels"] = {"free": int((states == occ.FREE).sum()), "occupied": int((states == occ.OCCUPIED).sum()),
-                         "unknown": int((states == occ.UNSEEN).sum())}
-    if fv.octomap:
-        summary["octomap"] = octomap_agreement(frames, grid, spec, params, fv.progress)
-
-    poses = np.stack([f["pose"] for f in frames])
-    heights = up[1] * poses[:, up[0], 3]
-    top = views.band_plan(states, spec, up, heights.min() - fv.band, heights.max() + fv.band)
-    h = float(np.mean(heights)) if fv.slice_height is None else float(fv.slice_height)
-    half = spec.voxel / 2
-    sl = views.band_plan(states, spec, up, h - half, h + half - 1e-9)
-    label = f"{os.path.basename(os.path.normpath(fv.data))}, {fv.depth}"
-    top_img = views.plan_image(top, spec, up, poses[:, :3, 3],
-                               f"{label}, heights {heights.min() - fv.band:.1f}..{heights.max() + fv.band:.1f} m")
-    slice_img = views.plan_image(sl, spec, up, poses[:, :3, 3], f"{label}, slice at {h:.2f} m")
-    summary.update(slice_height=h, band=[float(heights.min() - fv.band), float(heights.max() + fv.band)])
-    os.makedirs(fv.out, exist_ok=True)
-    build.save_grid(os.path.join(fv.out, "grid.npz"), grid, spec, params, poses=poses,
-                    up=np.array([up[0], up[1]]))
-    write_png(os.path.join(fv.out, "topdown.png"), top_img)
-    write_png(os.path.join(fv.out, "slice.png"), slice_img)
-    write_json(os.path.join(fv.out, "map.json"), summary)
-    v = summary["voxels"]
+    summary = map_sequence(seq, idx, fv.out, depth=fv.depth, params=params, voxel=fv.voxel,
+                           up=_up(fv.up, seq.poses[idx]), spec=_bounds(fv.bounds, fv.voxel) if fv.bounds else None,
+                           band=fv.band, slice_height=fv.slice_height, workdir=fv.workdir,
+                           checkpoint=fv.checkpoint, model_input=fv.model_input, fit=fv.fit, seed=fv.seed,
+                           octomap=fv.octomap, progress=fv.progress)
+    v, shape = summary["voxels"], tuple(summary["grid_shape"])
     extra = ""
     if fv.octomap:
         o = summary["octomap"]
         extra = f"; OctoMap agreement {o['agree']}/{o['observed']} voxels ({100 * o['agree_fraction']:.3f} %)"
-    print(f"{PROG}: {len(frames)} frames of {fv.depth} depth -> {spec.shape} voxels of {spec.voxel} m: "
+    print(f"{PROG}: {summary['frames']} frames of {fv.depth} depth -> {shape} voxels of {summary['voxel']} m: "
           f"{v['occupied']} occupied, {v['free']} free{extra} -> {fv.out}")
     return 0
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 from tofjax.errors import CheckFailed, UsageError
 from tofjax.commands.common import one_line_errors, parse, require
-from tofjax.interop.parity import KNN_KEYS, TENSORS, compare, io_to_batch, knn_agreement, load_io, run_model
 
 
 def _define(fv):
@@ -63,45 +62,11 @@ def main(argv: list[str]) -> int:
         if not train_parity.run(args.state_dict, args.io, args.train_step, verbose=args.all_tensors):
             raise CheckFailed("the training step does not match the reference (rows marked FAIL)")
         return 0
-    from tofjax.interop.torch_convert import load_reference_variables
-    from tofjax.models.toformer import check_input_size, model_config
+    from tofjax.interop.parity import forward_parity
 
-    io = load_io(args.io)
-    batch = io_to_batch(io)
-    check_input_size(*batch["rgb"].shape[1:3])
-    cfg = model_config()
-    cfg.compute_dtype = args.compute_dtype
-    if "knn_idx_1" in io:  # a reference run with another k: match it
-        cfg.knn_k = int(io["knn_idx_1"].shape[-1])
-    variables = load_reference_variables(args.state_dict, cfg)
-
-    have_knn = all(k in io for k in KNN_KEYS)
-    if args.reference_knn and not have_knn:
-        raise UsageError(f"{args.io}: --reference_knn needs {list(KNN_KEYS)}")
-    fed = run_model(variables, cfg, batch, tuple(io[k] for k in KNN_KEYS)) if have_knn else None
-    ours = fed if args.reference_knn else run_model(variables, cfg, batch)
-
-    rows, all_ok = [], True
-    knn_exact = True
-    if have_knn:
-        for i, key in enumerate(KNN_KEYS, 1):
-            differ, not_tie = knn_agreement(fed[f"knn_features_{i}"], io[key], cfg.knn_k)
-            knn_exact &= differ == 0
-            ok = not_tie == 0
-            all_ok &= ok or args.reference_knn
-            status = ("pass" if ok else "FAIL") if not args.reference_knn else "info"
-            rows.append((key, f"{differ} sets differ", f"{not_tie} not at ties", status))
-    for name in TENSORS:
-        if name not in io:
-            continue
-        atol = args.pred_atol if name == "pred" else args.atol
-        max_abs, max_rel, ok = compare(ours[name], io[name], atol, args.rtol)
-        # With own kNN, tensors after the first EdgeConv legitimately differ at tie choices.
-        judged = args.reference_knn or name in ("enc_0", "pred") or knn_exact
-        all_ok &= ok or not judged
-        status = ("pass" if ok else "FAIL") if judged else "info"
-        rows.append((name, f"{max_abs:.3e}", f"{max_rel:.3e}", status))
-
+    rows, all_ok = forward_parity(args.state_dict, args.io, reference_knn=args.reference_knn,
+                                  atol_intermediates=args.atol, rtol=args.rtol, pred_atol=args.pred_atol,
+                                  compute_dtype=args.compute_dtype)
     mode = "reference kNN fed" if args.reference_knn else "own kNN"
     precision = "" if args.compute_dtype == "float32" else f", compute_dtype {args.compute_dtype}"
     print(f"parity ({mode}{precision}): {args.state_dict} on {args.io}")

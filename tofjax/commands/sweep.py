@@ -4,9 +4,10 @@ S is a sweep config (experiments/configs/sweeps/ablation.py): rows, seeds, the t
 every cell shares (`--config.train.FIELD=VALUE`), protocols, seeds_in_parallel. Each cell trains
 and is evaluated in W/<row>/seed_<s>/; finished cells are skipped, interrupted ones resume.
 Results: W/results.{md,json,csv,png}. One progress line per cell (i/n, row, seed, elapsed, ETA).
-When config.train.data.root does not exist and config.make_data holds `tofjax make-data`
-arguments, the dataset is written there first (deterministic: the same arguments give the same
-files), so one command reproduces a study from scratch.
+When config.train.data.root does not exist (and config.write_missing_data), the dataset of
+config.make_data (tofjax.data.synthetic_dataset.DatasetSpec's fields) is written there first
+(deterministic: the same spec gives the same files), so one command reproduces a study from
+scratch.
 XLA programs are kept in the persistent compilation cache (TOFJAX_COMPILATION_CACHE=DIR or =off),
 so a network compiles once for all its seeds and a rerun compiles nothing.
 """
@@ -14,13 +15,11 @@ so a network compiles once for all its seeds and a rerun compiles nothing.
 from __future__ import annotations
 
 import logging
-import os
 import shlex
 
-from tofjax.errors import UsageError
-
-
 from tofjax.commands.common import one_line_errors, parse, require
+
+
 def _define(fv):
     from absl import flags
 
@@ -40,21 +39,5 @@ def main(argv: list[str]) -> int:
 
     command = shlex.join(["tofjax", "sweep", *argv])
     sweep.run_sweep(fv.config, fv.workdir, progress=fv.progress, command=command,
-                    prepare_data=None if fv.collect else make_missing_data, collect_only=fv.collect)
+                    prepare_data=None if fv.collect else sweep.write_missing_data, collect_only=fv.collect)
     return 0
-
-
-def make_missing_data(config) -> None:
-    """Write config.train.data.root with `tofjax make-data {config.make_data}` if it is missing."""
-    from tofjax.commands import make_data
-
-    root = config.train.data.root
-    args = config.get("make_data", "")
-    if os.path.isdir(root) or not args:
-        return  # an existing dataset is used as it is; without make_data, check_inputs says why
-    argv = shlex.split(args)
-    if any(a.split("=")[0] in ("--out", "--overwrite") for a in argv):
-        raise UsageError(f"config.make_data={args!r}: --out is config.train.data.root; drop --out/--overwrite")
-    print(f"tofjax sweep: {root} does not exist: tofjax make-data {args} --out {root}", flush=True)
-    if make_data.main(argv + ["--out", root, "--quiet"]) != 0:
-        raise UsageError(f"config.make_data={args!r}: tofjax make-data failed (its error is above)")

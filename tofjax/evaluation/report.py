@@ -104,3 +104,44 @@ def write_eval_report(out_dir: str, results: dict, panels: dict, *, title: str, 
     plot_rel_by_range(results, paths["rel_plot"], title=f"REL by depth range ({title})")
     paths["panels"] = save_panels(panels, os.path.join(out_dir, "panels"), max_depth)
     return paths
+
+
+def plot_training_curve(workdir: str, path: str) -> bool:
+    """train.jsonl's loss (and val.jsonl's RMSE) against the step, to `path`; False without logs."""
+    from tofjax.logging_utils import read_jsonl
+
+    rows = read_jsonl(os.path.join(workdir, "train.jsonl"))
+    val = read_jsonl(os.path.join(workdir, "val.jsonl")) if os.path.exists(os.path.join(workdir, "val.jsonl")) else []
+    if not rows:
+        return False
+    fig, ax = plt.subplots(figsize=(6, 3), dpi=120)
+    ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], label="train loss (L1+L2, multi-scale)")
+    if val:
+        ax.plot([r["step"] for r in val], [r["rmse"] for r in val], "o-", label="val RMSE [m]")
+    ax.set_xlabel("step")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def write_run_report(report_dir: str, run_dir: str, config, summary: dict, *, title: str, data_note: str) -> str:
+    """report_dir/README.md: the run's config line, its training curve and each protocol's table,
+    REL-by-range plot and panels (`summary` from tofjax.evaluation.evaluate.evaluate_workdir)."""
+    lines = [f"# {title}", "",
+             f"Config `{config.name}`: {config.data.height}x{config.data.width} images, "
+             f"{config.data.num_points} points, batch {config.batch_size}, "
+             f"{config.num_train_steps if config.num_train_steps > 0 else 'all'} steps; {data_note}.", ""]
+    if plot_training_curve(run_dir, os.path.join(report_dir, "training.png")):
+        lines += ["![training curve](training.png)", ""]
+    for protocol, item in summary.items():
+        sub = f"{config.data.test_split}_{protocol}"
+        lines += [markdown_table(item["results"], f"{config.data.test_split} / {protocol}"),
+                  f"![REL by depth range]({sub}/rel_by_range.png)", ""]
+        lines += [f"![panel]({os.path.relpath(p, report_dir)})" for p in item["paths"]["panels"]] + [""]
+    path = os.path.join(report_dir, "README.md")
+    with open(path, "w", encoding="utf-8") as f:
+        f.write("\n".join(lines))
+    return path

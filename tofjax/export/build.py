@@ -225,3 +225,29 @@ def export_model(cfg, variables, fmt: str, shapes: Shapes, out: str, source: dic
             "model_config": cfg.to_dict()}
     write_artifact(out, data, meta)
     return meta
+
+
+def weights_for_export(*, workdir: str | None = None, checkpoint: str | int | None = "latest",
+                       state_dict: str | None = None, random_seed: int | None = None):
+    """The weights to export, from exactly one source -> (model config, variables, source record):
+    a trained run (`workdir`, its `checkpoint`), a reference state dict (.pt / .npz), or a
+    random init (`random_seed`) of the default model."""
+    import jax
+
+    from tofjax.models.toformer import ToFormer, example_batch, model_config, model_config_from
+
+    if workdir:
+        from tofjax.inference import load_checkpoint
+
+        config, _, variables, step = load_checkpoint(workdir, checkpoint)
+        source = {"kind": "workdir", "path": os.path.abspath(workdir), "checkpoint": checkpoint, "step": step}
+        return model_config_from(config), variables, source
+    cfg = model_config()
+    if state_dict:
+        from tofjax.interop.torch_convert import load_reference_variables
+
+        return cfg, load_reference_variables(state_dict, cfg), {"kind": "state_dict", "path": os.path.abspath(state_dict)}
+    if random_seed is None:
+        raise ConfigError("weights_for_export: give workdir, state_dict or random_seed")
+    variables = jax.jit(ToFormer(cfg).init)(jax.random.key(random_seed), example_batch(1, 32, 32, max(cfg.knn_k, 32)))
+    return cfg, variables, {"kind": "random_init", "seed": random_seed}

@@ -242,3 +242,22 @@ def read_depth_png(path, scale: float = 1000.0) -> np.ndarray:
     if img.ndim != 2 or img.dtype != np.uint16:
         raise InputError(f"{path}: expected a single-channel uint16 PNG, got {img.dtype} {img.shape}")
     return (img.astype(np.float32) / np.float32(scale)).astype(np.float32)
+
+
+def write_gt_sequence(out: str, gts, *, stamps=None, poses=None, world=None, map_path: str | None = None) -> None:
+    """OUT/gt/<name>.png for each GT frame (F,H,W) metres (name: the 6-digit index, or the TUM
+    timestamp when `stamps` are given), each written atomically; with `poses` also
+    OUT/poses.txt, and with `map_path` the map `world` (.ply, or .npy float32)."""
+    names = [f"{t:.6f}" for t in stamps] if stamps is not None else [f"{i:06d}" for i in range(len(gts))]
+    for name, gt in zip(names, gts):
+        write_depth_png(os.path.join(out, "gt", f"{name}.png"), gt)
+    if poses is not None:
+        tmp = os.path.join(out, "poses.txt.tmp")
+        np.savetxt(tmp, np.asarray(poses).reshape(len(poses), 16), fmt="%.9f",
+                   header="camera-to-world 4x4 row-major per frame, metres, OpenCV camera axes")
+        os.replace(tmp, os.path.join(out, "poses.txt"))
+    if map_path:
+        if map_path.endswith(".npy"):
+            np.save(map_path, np.asarray(world, np.float32))
+        else:
+            write_ply(map_path, world)

@@ -92,3 +92,54 @@ def knn_agreement(features: np.ndarray, ref_idx: np.ndarray, k: int) -> tuple[in
             if np.any(np.abs(dist[js] - kth) > TIE_ULPS * eps * (sq[i] + sq[js])):
                 not_tie += 1
     return differ, not_tie
+
+
+def forward_parity(state_dict: str, io_path: str, *, reference_knn: bool = False, atol_intermediates: float = 1e-4,
+                   rtol: float = 0.0, pred_atol: float = 1e-3, compute_dtype: str = "float32"):
+    """Our forward pass with the reference's weights against its recorded one -> (rows, all_ok):
+    rows (tensor, max abs / kNN column, max rel / tie column, "pass" | "FAIL" | "info").
+
+    Each tensor passes within atol x max(1, max|ref|) (+ rtol x |ref|); pred within pred_atol.
+    With our own kNN (reference_knn False), tensors after the first EdgeConv are judged only if
+    every kNN set matches (they legitimately differ at tie choices), else reported as "info".
+    """
+    from tofjax.interop.torch_convert import load_reference_variables
+    from tofjax.models.toformer import check_input_size, model_config
+
+    io = load_io(io_path)
+    batch = io_to_batch(io)
+    check_input_size(*batch["rgb"].shape[1:3])
+    cfg = model_config()
+    cfg.compute_dtype = compute_dtype
+    if "knn_idx_1" in io:  # a reference run with another k: match it
+        cfg.knn_k = int(io["knn_idx_1"].shape[-1])
+    variables = load_reference_variables(state_dict, cfg)
+
+    have_knn = all(k in io for k in KNN_KEYS)
+    if reference_knn and not have_knn:
+        raise InputError(f"{io_path}: reference_knn needs {list(KNN_KEYS)}")
+    fed = run_model(variables, cfg, batch, tuple(io[k] for k in KNN_KEYS)) if have_knn else None
+    ours = fed if reference_knn else run_model(variables, cfg, batch)
+
+    rows, all_ok = [], True
+    knn_exact = True
+    if have_knn:
+        for i, key in enumerate(KNN_KEYS, 1):
+            differ, not_tie = knn_agreement(fed[f"knn_features_{i}"], io[key], cfg.knn_k)
+            knn_exact &= differ == 0
+            ok = not_tie == 0
+            all_ok &= ok or reference_knn
+            status = ("pass" if ok else "FAIL") if not reference_knn else "info"
+            rows.append((key, f"{differ} sets differ", f"{not_tie} not at ties", status))
+    for name in TENSORS:
+        if name not in io:
+            continue
+        atol = pred_atol if name == "pred" else atol_intermediates
+        max_abs, max_rel, ok = compare(ours[name], io[name], atol, rtol)
+        # With own kNN, tensors after the first EdgeConv legitimately differ at tie choices.
+        judged = reference_knn or name in ("enc_0", "pred") or knn_exact
+        all_ok &= ok or not judged
+        status = ("pass" if ok else "FAIL") if judged else "info"
+        rows.append((name, f"{max_abs:.3e}", f"{max_rel:.3e}", status))
+
+    return rows, all_ok

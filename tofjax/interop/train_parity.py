@@ -103,7 +103,7 @@ def run_step(variables: dict, cfg, batch: dict, ts: dict):
     lr0 = float(train.learning_rate_fn(config, steps_per_epoch)(0))
     if not np.isclose(lr0, float(ts["lr_step1"]), rtol=1e-6, atol=0.0):
         raise CheckFailed(f"reference schedule gives lr {lr0:.7e} at step 1, the fixture {float(ts['lr_step1']):.7e}")
-    loss_cfg = ml_collections.ConfigDict({"l1_weight": 1.0, "l2_weight": 1.0})  # clamps at the model's range
+    loss_cfg = ml_collections.ConfigDict({"max_depth": float(cfg.max_depth), "l1_weight": 1.0, "l2_weight": 1.0})
     state = train.train_state_from_variables(variables, config, model, steps_per_epoch)
     knn = tuple(jnp.asarray(ts[f"knn_idx_{i}"], jnp.int32) for i in (1, 2, 3))
     weights = jnp.asarray(np.asarray(ts["scale_weights"], np.float32))

@@ -9,6 +9,8 @@ boundaries. The tree is unbounded; only the voxels inside the grid are compared.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from tofjax.errors import MissingExtraError
@@ -90,3 +92,25 @@ def compare_states(ours, theirs) -> dict:
     return {"confusion": conf.tolist(), "observed": observed, "agree": agree,
             "agree_fraction": agree / observed if observed else 1.0,
             "occupied_iou": iou(OCCUPIED), "free_iou": iou(FREE)}
+
+
+def octomap_agreement(frames, grid, spec, params, progress) -> dict:
+    """The frames' scans in an OcTree, compared voxel by voxel with `grid` (compare_states)."""
+    from tqdm.auto import tqdm
+
+    from tofjax.mapping import occupancy as occ
+
+    tree = make_octree(spec, params)
+    t0 = time.perf_counter()
+    for f in tqdm(frames, desc="octomap", unit="frame", disable=not progress):
+        origin, pts, valid = (np.asarray(a) for a in occ.depth_rays(f["depth"], f["K"], f["pose"], params.stride))
+        insert_scan(tree, origin, pts[valid], params)
+    seconds = time.perf_counter() - t0
+    theirs, their_lo = octree_states(tree, spec, params)
+    ours = np.asarray(occ.classify(grid, params))
+    out = compare_states(ours, theirs)
+    both = (ours > 0) & (theirs > 0)
+    out["max_log_odds_difference"] = float(np.abs(np.asarray(grid.log_odds)[both] - their_lo[both]).max()) \
+        if both.any() else 0.0
+    out["octomap_insert_seconds"] = seconds
+    return out

@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import os
 import re
+import sys
+
+import numpy as np
 
 # Ablation of the main components: row -> RMSE (mm), REL, GFLOPs at 640x480. The rows are not
 # cumulative (tofjax.models.toformer.ABLATION_ROWS); F_sparse_to_dense is the 3D-branch
@@ -81,3 +84,79 @@ def shared_tables_path() -> str:
     checkout's; an installed tofjax has none)."""
     here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     return os.path.join(os.path.dirname(here), "shared", "reference", "PAPER_TABLES.md")
+
+
+# -- the paper's claims (PAIRS), checked on a sweep's table --
+
+
+def paper_checks(summary: dict, protocol: str = "tof_visual", metric: str = "rmse") -> list[dict]:
+    """The paper's claims on `protocol`'s RMSE, each a paired comparison over seeds (Holm over
+    all of them): [{"claim", "holds" (on the means, in the claim's direction), "mean", "ci95",
+    "p_t", "p_sign_flip", "p_holm", "verdict", "detectable", "seeds_needed", "detail"}] for the
+    claims whose rows were run.
+
+    "F has the lowest RMSE" is tested as F against the best other row; "SPN helps more with MXCA
+    and 3D" as the per-seed (C - F) - (A - B); "F beats a fill" as F against the fill's score on
+    the same inputs."""
+    from tofjax.studies import paired as paired_stats
+    from tofjax.studies.tables import cell_values, comparison_record, pairs_by_seed
+
+    values = {e["row"]: cell_values(summary, e["row"], protocol, metric)
+              for e in summary["rows"] if protocol in e["protocols"]}
+    values = {r: v for r, v in values.items() if v}
+    if not values:
+        return []
+    means = {r: float(np.mean(list(v.values()))) for r, v in values.items()}
+    family = []
+
+    def claim(text, a_vals, b_vals, expected, detail_rows, expected_by="the paper's"):
+        a, b, seeds = pairs_by_seed(a_vals, b_vals)
+        family.append({"claim": text, "a": a, "b": b, "seeds": seeds, "expected": expected,
+                       "expected_by": expected_by, "rows": detail_rows})
+
+    if "F" in values and len(values) > 1:
+        best_other = min((r for r in values if r != "F"), key=means.get)
+        claim(f"F has the lowest RMSE of all rows (F against the best other row, {best_other})",
+              values["F"], values[best_other], "lower", ("F", best_other))
+    for text, better, worse in PAIRS:
+        if better in values and worse in values:
+            claim(text, values[better], values[worse], "lower", (better, worse))
+    if all(r in values for r in "ABCF"):
+        seeds = sorted(set.intersection(*(set(values[r]) for r in "ABCF")))
+        gain_full = {s: values["C"][s] - values["F"][s] for s in seeds}
+        gain_plain = {s: values["A"][s] - values["B"][s] for s in seeds}
+        claim("SPN helps more with MXCA and 3D (C - F larger than A - B)", gain_full, gain_plain,
+              "higher", ("C - F", "A - B"))
+    if "F" in values:
+        for method in sorted(summary["baselines"].get(protocol, {})):
+            fill = cell_values(summary, "F", protocol, metric, method)
+            claim(f"F beats {method} fill", values["F"], fill, "lower", ("F", f"{method} fill"),
+                  expected_by="the study's criterion")
+    out = []
+    for c in paired_stats.compare_family(family):
+        rec = comparison_record(c)
+        holds = rec["mean"] is not None and ((rec["mean"] < 0) == (c["expected"] == "lower")) and rec["mean"] != 0
+        a_name, b_name = (f"({r})" if " " in r and " fill" not in r else r for r in c["rows"])
+        out.append({"claim": c["claim"], "holds": holds, **rec,
+                    "detail": f"{a_name} - {b_name} = {rec['mean'] * 1000:+.1f} mm" if rec["mean"] is not None
+                    else "no common seeds"})
+    return out
+
+
+# -- the paper's numbers of a sweep config --
+
+def paper_tables(config) -> dict:
+    """{"ablation": {row: {"rmse_mm", "rel", ...}}, "slam": {label: {"protocol", "rmse_mm",
+    "mae_mm"}}}: the numbers packaged in tofjax.studies.paper, or those of config.paper_tables,
+    a file laid out as PAPER_TABLES.md ("" = the packaged ones); {} and a warning if it is missing."""
+    path = config.get("paper_tables", "")
+    if not path:
+        return tables()
+    if not os.path.exists(path):
+        print(f"tofjax sweep: warning: {path}: not found; the paper's columns stay empty", file=sys.stderr)
+        return {}
+    out = read_tables(path)
+    if len(out["ablation"]) < 7:
+        print(f"tofjax sweep: warning: {path}: found the paper's numbers for rows "
+              f"{sorted(out['ablation'])} only", file=sys.stderr)
+    return out

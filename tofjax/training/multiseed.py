@@ -80,7 +80,7 @@ def make_stacked_train_step(model, config, steps_per_epoch: int, mesh):
     """stacked_train_step jitted: state replicated (all K seeds on every device), batch split over
     `mesh`, the stacked state donated."""
     rep, bsh = parallel.replicated(mesh), parallel.batch_sharding(mesh)
-    fn = functools.partial(stacked_train_step, model=model, loss_cfg=config.loss,
+    fn = functools.partial(stacked_train_step, model=model, loss_cfg=train.loss_settings(config),
                            lr_fn=train.learning_rate_fn(config, steps_per_epoch))
     return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,))
 

@@ -162,7 +162,7 @@ def compute_gradients(params, batch_stats, batch: dict, scale_weights: jax.Array
     def loss_fn(p):
         out, updates = model.apply({"params": p, "batch_stats": batch_stats}, batch, train=True,
                                    mutable=["batch_stats"], rngs={"dropout": dropout_key}, **extra)
-        loss, aux = losses.multiscale_loss(out, batch["gt"], scale_weights, model.cfg.max_depth,
+        loss, aux = losses.multiscale_loss(out, batch["gt"], scale_weights, loss_cfg.max_depth,
                                            loss_cfg.l1_weight, loss_cfg.l2_weight)
         return loss, (aux, updates["batch_stats"])
 
@@ -224,10 +224,17 @@ def validate_config(config) -> None:
                               "(the loader and the loss read it from there); remove this field")
 
 
+def loss_settings(config) -> ml_collections.ConfigDict:
+    """config.loss with the depth range the loss clamps to: the model's (config.model.max_depth)."""
+    out = ml_collections.ConfigDict(config.loss.to_dict())
+    out.max_depth = float(config.model.max_depth)
+    return out
+
+
 def make_train_step(model, config, steps_per_epoch: int, mesh):
     """train_step jitted with the state replicated and the batch split over `mesh`."""
     rep, bsh = parallel.replicated(mesh), parallel.batch_sharding(mesh)
-    fn = functools.partial(train_step, model=model, loss_cfg=config.loss,
+    fn = functools.partial(train_step, model=model, loss_cfg=loss_settings(config),
                            lr_fn=learning_rate_fn(config, steps_per_epoch))
     return jax.jit(fn, in_shardings=(rep, bsh, rep, rep), out_shardings=(rep, rep), donate_argnums=(0,))
 

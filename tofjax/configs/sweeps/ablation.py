@@ -4,7 +4,7 @@ synthetic data at a CPU size, scored on ToF&Visual and ToF-only, and row F on th
     tofjax sweep --config experiments/configs/sweeps/ablation.py --workdir runs/ablation
 
 writes the dataset first when config.train.data.root is missing (`tofjax make-data` with
-config.make_data's arguments), then trains and scores every cell.
+config.make_data's spec), then trains and scores every cell.
 
 `--config.train.FIELD=VALUE` changes the training config every cell shares (any field of
 laser_tof.py); `--config.rows=A,F --config.seeds=0,1` a subset. Row switches come from
@@ -52,17 +52,22 @@ def get_config():
     # file laid out as PAPER_TABLES.md.
     c.paper_tables = ""
     # Rows trained elsewhere on the same batches, paired by seed with one of ours (comma list of
-    # files, tofjax.studies.sweep.EXTERNAL_FORMAT; a bare name is looked up beside this config): the torch
+    # files, tofjax.studies.tables.EXTERNAL_FORMAT; a bare name is looked up beside this config): the torch
     # reference's own-init runs of row F on this config's batches (its reference_runs README).
     c.external_rows = "ablation_torch_reference_F.json"
-    # `tofjax make-data` arguments (without --out) that write train.data.root when it is missing;
-    # "": never write data (a missing root is then an error).
+    # The dataset written to train.data.root when that folder is missing: the fields of
+    # tofjax.data.synthetic_dataset.DatasetSpec (`tofjax make-data` takes the same as flags:
+    # --sequences 32 --frames 12 --height 48 --width 64 --seed 0 --test_sequences 4
+    # --val_sequences 2 --balance_kinds --slam_variants shi_tomasi,no_ba).
+    # write_missing_data=False: never write data (a missing root is then an error).
     # 32 short sequences rather than 8 long ones: at the same step budget the networks see 26
     # training scenes instead of 6 (consecutive frames of a sequence are near-duplicates), and
     # the test set is 4 unseen scenes, one of each kind, instead of one
     # (experiments/results/ablation_synthetic_cpu.md: on 8 sequences 400 steps did worse than 200).
-    c.make_data = ("--sequences 32 --frames 12 --height 48 --width 64 --seed 0 "
-                   "--test_sequences 4 --val_sequences 2 --balance_kinds --slam_variants shi_tomasi,no_ba")
+    c.write_missing_data = True
+    c.make_data = ml_collections.ConfigDict(dict(
+        sequences=32, frames=12, height=48, width=64, seed=0, test_sequences=4, val_sequences=2,
+        balance_kinds=True, slam_variants="shi_tomasi,no_ba"))
 
     # The training config of every cell (laser_tof.py, scaled to a CPU): the paper trains the
     # ablation on ToF&Visual input, so do the cells; loss and optimiser are the paper's.
