@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from tests.conftest import REFERENCE_IO, REFERENCE_STATE_DICT
-from tofjax.commands import parity
+from tofjax.commands import parity as parity_cmd
+from tofjax.interop import parity
 from tofjax.interop.torch_convert import load_reference_variables
 from tofjax.models.toformer import model_config
 
@@ -58,7 +59,7 @@ def test_tie_check_catches_a_wrong_neighbour(reference, fed_run):
 
 
 def test_parity_command_own_knn_passes(shared_dir, capsys):
-    code = parity.main(["--state-dict", str(REFERENCE_STATE_DICT), "--io", str(REFERENCE_IO)])
+    code = parity_cmd.main(["--state-dict", str(REFERENCE_STATE_DICT), "--io", str(REFERENCE_IO)])
     out = capsys.readouterr().out
     assert code == 0, out
     assert "knn_idx_1" in out and "sets differ" in out and out.strip().endswith("PASS")
@@ -73,7 +74,7 @@ def test_parity_command_fails_on_wrong_tensors(shared_dir, tmp_path, capsys):
         io.pop(key)  # keep the run short: no kNN fed, no downstream rows
     path = tmp_path / "io.npz"
     np.savez(path, **io)
-    code = parity.main(["--state-dict", str(REFERENCE_STATE_DICT), "--io", str(path)])
+    code = parity_cmd.main(["--state-dict", str(REFERENCE_STATE_DICT), "--io", str(path)])
     out = capsys.readouterr().out
     assert code == 1
     assert "enc_0" in out and "FAIL" in out
@@ -81,7 +82,7 @@ def test_parity_command_fails_on_wrong_tensors(shared_dir, tmp_path, capsys):
 
 def test_parity_command_bad_input_is_one_line(tmp_path, capsys):
     np.savez(tmp_path / "io.npz", rgb=np.zeros((1, 3, 32, 32), np.float32))
-    code = parity.main(["--state-dict", str(tmp_path / "none.npz"), "--io", str(tmp_path / "io.npz")])
+    code = parity_cmd.main(["--state-dict", str(tmp_path / "none.npz"), "--io", str(tmp_path / "io.npz")])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "missing input arrays" in err and len(err.splitlines()) == 1
 
