@@ -18,7 +18,7 @@ import ml_collections
 import numpy as np
 
 from tofjax import parallel
-from tofjax.errors import NonFiniteError, UsageError
+from tofjax.errors import CheckpointError, NonFiniteError, UnreadableCheckpointError, UsageError
 from tofjax.logging_utils import compiling
 from tofjax.models.toformer import build_model, dummy_batch
 from tofjax.training import checkpointing
@@ -46,9 +46,9 @@ def load_checkpoint(workdir: str, checkpoint: str | int | None = None, mesh=None
     `mesh` (default: all devices).
     """
     if not os.path.isdir(workdir):
-        raise checkpointing.CheckpointError(f"{workdir}: no such workdir")
+        raise CheckpointError(f"{workdir}: no such workdir")
     if not os.path.isdir(checkpointing.checkpoint_dir(workdir)):
-        raise checkpointing.CheckpointError(f"{workdir}: no checkpoints folder (train first)")
+        raise CheckpointError(f"{workdir}: no checkpoints folder (train first)")
     manager = checkpointing.make_manager(workdir, read_only=True)
     step = checkpointing.resolve_step(manager, checkpoint)
     config = ml_collections.ConfigDict(checkpointing.read_config(manager, step))
@@ -60,11 +60,11 @@ def load_checkpoint(workdir: str, checkpoint: str | int | None = None, mesh=None
     try:
         variables = checkpointing.restore_variables(
             workdir, step, target)
-    except checkpointing.UnreadableCheckpointError as e:
+    except UnreadableCheckpointError as e:
         others = sorted(s for s in steps if s != step)
         if not others:
             raise
-        raise checkpointing.UnreadableCheckpointError(
+        raise UnreadableCheckpointError(
             f"{e}; other checkpoints: steps {others} (choose one with --checkpoint STEP)") from e
     return config, model, variables, step
 
