@@ -10,7 +10,7 @@ import pytest
 
 from tofjax.interop.init_stats import compare_init, load_stats
 from tofjax.interop.torch_convert import to_torch_names
-from tofjax.models import initializers
+from tofjax.models import batched_init, initializers
 from tofjax.models.toformer import ToFormer, example_batch, model_config
 
 SEEDS = (0, 1, 2)
@@ -27,10 +27,10 @@ def init_samples(**overrides) -> list[dict]:
     cfg = model_config()
     cfg.update(overrides)
     model = ToFormer(cfg)
-    init = jax.jit(lambda key: model.init({"params": key}, example_batch(1, 16, 16, 32)))
+    init = batched_init.jitted_init(model)  # jax.jit(model.init)'s values, compiled faster (test_batched_init)
     out = []
     for seed in SEEDS:
-        variables = init(jax.random.PRNGKey(seed))
+        variables = init(jax.random.PRNGKey(seed), example_batch(1, 16, 16, 32))
         out.append({**to_torch_names(variables["params"]),
                     **to_torch_names(variables["batch_stats"], "batch_stats")})
     return out

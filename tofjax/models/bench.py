@@ -9,7 +9,7 @@ import time
 import jax
 import numpy as np
 
-from tofjax.models import toformer
+from tofjax.models import batched_init, toformer
 from tofjax.models.flops import count_macs, paper_convention_counts
 
 
@@ -52,8 +52,7 @@ def benchmark_forward(config, sizes, points: int, repeats: int) -> dict:
     h0, w0 = min(sizes, key=lambda s: s[0] * s[1])
     c0 = config.copy_and_resolve_references()
     c0.data.height, c0.data.width, c0.data.num_points = h0, w0, points
-    variables = jax.jit(lambda k: model.init({"params": k}, toformer.dummy_batch(c0, 1), train=False))(
-        jax.random.PRNGKey(0))
+    variables = batched_init.jitted_init(model, train=False)(jax.random.PRNGKey(0), toformer.dummy_batch(c0, 1))
     n_params = sum(x.size for x in jax.tree.leaves(variables["params"]))
     rows = [bench_size(model, variables, h, w, points, repeats) for h, w in sizes]
     row = toformer.ablation_row_of(toformer.model_config_from(config))

@@ -22,6 +22,9 @@ zero biases), `gamma_xca` 1, DCNv4's offset_mask kernel 0 with the modulation bi
 trained with it (all trained numbers committed before the field) can be reproduced. A saved
 config without `model.init` reads as "flax" (`checkpointing.upgrade_legacy_model_section`).
 
+Every random initialiser here is `batched_init.deferrable`: the same draw, batched with the
+others when the model is initialised through `batched_init` (what training does).
+
 Fans follow torch's `_calculate_fan_in_and_fan_out` on torch's weight layout, whatever the
 flax layout (`LAYOUTS`): fan_in = in_channels/groups x kh x kw, fan_out = out_channels x kh x kw.
 """
@@ -35,6 +38,8 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 from flax.linen import initializers as flax_init
+
+from tofjax.models.batched_init import deferrable
 
 Initializer = Callable[..., jax.Array]
 
@@ -55,14 +60,14 @@ def kaiming_normal_fan_out(layout: str) -> Initializer:
     """torch `kaiming_normal_(w, mode="fan_out", nonlinearity="relu")`: N(0, 2 / fan_out)
     (not truncated), the reference encoder's `_init_weights` for Conv2d and Linear weights."""
     in_axis, out_axis = LAYOUTS[layout]
-    return flax_init.variance_scaling(2.0, "fan_out", "normal", in_axis=in_axis, out_axis=out_axis)
+    return deferrable(flax_init.variance_scaling(2.0, "fan_out", "normal", in_axis=in_axis, out_axis=out_axis))
 
 
 def torch_default_kernel(layout: str) -> Initializer:
     """torch `kaiming_uniform_(w, a=sqrt(5))` of Conv2d / ConvTranspose2d / Linear
     `reset_parameters`: gain^2 = 2 / (1 + 5), so U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
     in_axis, out_axis = LAYOUTS[layout]
-    return flax_init.variance_scaling(1.0 / 3.0, "fan_in", "uniform", in_axis=in_axis, out_axis=out_axis)
+    return deferrable(flax_init.variance_scaling(1.0 / 3.0, "fan_in", "uniform", in_axis=in_axis, out_axis=out_axis))
 
 
 def torch_default_bias(fan_in: int) -> Initializer:
@@ -73,15 +78,15 @@ def torch_default_bias(fan_in: int) -> Initializer:
     def init(key, shape, dtype=jnp.float32):
         return jax.random.uniform(key, shape, dtype, -bound, bound)
 
-    return init
+    return deferrable(init)
 
 
 def lecun_normal(layout: str) -> Initializer:
     """flax's default kernel init as the "flax" scheme used it: lecun_normal with flax's own
     fans (depthwise kernels: `in_axis=(0, 1), out_axis=()`, as that scheme drew them)."""
     if layout == "depthwise":
-        return flax_init.lecun_normal(in_axis=(0, 1), out_axis=())
-    return flax_init.lecun_normal()
+        return deferrable(flax_init.lecun_normal(in_axis=(0, 1), out_axis=()))
+    return deferrable(flax_init.lecun_normal())
 
 
 def dcn_offset_mask_bias(groups: int, modulation: float) -> Initializer:

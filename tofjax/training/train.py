@@ -31,6 +31,7 @@ from tofjax import cpu_flags, parallel
 from tofjax.data.loaders import make_train_loader, num_train_samples
 from tofjax.errors import ConfigError, DataError, NonFiniteError
 from tofjax.logging_utils import compiling
+from tofjax.models import batched_init
 from tofjax.models.toformer import build_model, dummy_batch
 from tofjax.training import checkpointing, losses, preemption
 from tofjax import errors
@@ -105,9 +106,12 @@ def learning_rate_fn(config: ml_collections.ConfigDict, steps_per_epoch: int) ->
 
 def create_train_state(rng: jax.Array, config: ml_collections.ConfigDict, model,
                        steps_per_epoch: int) -> TrainState:
-    """Initialise model variables (jitted, on a dummy batch of the config's shapes) and AdamW."""
-    init = jax.jit(functools.partial(model.init, train=False))
-    variables = init({"params": rng}, dummy_batch(config, 1))
+    """Initialise model variables (jitted, on a dummy batch of the config's shapes) and AdamW.
+
+    The variables are `jax.jit(model.init)`'s, bit for bit; their random draws are batched
+    (models.batched_init) because XLA:CPU compiles one while loop per threefry call.
+    """
+    variables = batched_init.jitted_init(model, train=False)(rng, dummy_batch(config, 1))
     return train_state_from_variables(variables, config, model, steps_per_epoch)
 
 
