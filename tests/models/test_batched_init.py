@@ -63,7 +63,7 @@ class EveryInitializer(nn.Module):
 def test_every_initializer_draws_the_same_batched(scheme, part):
     module = EveryInitializer(Inits(scheme=scheme, part=part))
     x = jnp.ones((2,))
-    for raw in RAW_KEYS[:2]:
+    for raw in RAW_KEYS[:2] + [jax.random.key(5)]:  # raw keys, and a typed one
         plain = jax.jit(module.init)(raw, x)
         batched = batched_init.jitted_init(module)(raw, x)
         assert jax.tree.structure(batched) == jax.tree.structure(plain)
@@ -82,6 +82,11 @@ def test_batched_init_compiles_two_threefry_loops():
     loops = lambda fn: fn.lower(RAW_KEYS[0], x).compile().as_text().count(" while(")  # noqa: E731
     assert loops(jax.jit(module.init)) >= 12
     assert loops(batched_init.jitted_init(module)) == 2
+
+
+def test_only_a_threefry_key_is_taken():
+    with pytest.raises(TypeError, match="needs a threefry2x32 key"):
+        batched_init.deferred_key(jax.random.key(0, impl="rbg"))
 
 
 def test_a_draw_key_serves_one_draw():

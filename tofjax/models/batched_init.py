@@ -99,9 +99,13 @@ DEFERRED_THREEFRY = jex_random.define_prng_impl(
     name="deferred_threefry2x32", tag="dfr")
 
 
-def deferred_key(raw_key: jax.Array) -> jax.Array:
-    """A DEFERRED_THREEFRY key equal to the raw threefry key `raw_key` (uint32[2])."""
-    return jax.random.wrap_key_data(jnp.concatenate([jnp.asarray(raw_key, jnp.uint32),
+def deferred_key(key: jax.Array) -> jax.Array:
+    """A DEFERRED_THREEFRY key equal to the threefry key `key` (raw uint32[2], or typed)."""
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if jax.random.key_impl(key) != jax.random.key_impl(jax.random.key(0, impl="threefry2x32")):
+            raise TypeError(f"batched_init needs a threefry2x32 key, got {jax.random.key_impl(key)}")
+        key = jax.random.key_data(key)
+    return jax.random.wrap_key_data(jnp.concatenate([jnp.asarray(key, jnp.uint32),
                                                      jnp.zeros((2,), jnp.uint32)]), impl=DEFERRED_THREEFRY)
 
 
@@ -190,7 +194,7 @@ def resolve_draws(variables):
 
 def init(model, rng: jax.Array, *args, **kwargs):
     """`model.init({"params": rng}, *args, **kwargs)` with its random draws batched; call it
-    inside `jax.jit` (see `jitted_init`). `rng`: a raw threefry key, uint32[2]."""
+    inside `jax.jit` (see `jitted_init`). `rng`: a threefry key, raw uint32[2] or typed."""
     if not jax.config.jax_threefry_partitionable:
         return model.init({"params": rng}, *args, **kwargs)  # the bits below are partitionable threefry's
     return resolve_draws(model.init({"params": deferred_key(rng)}, *args, **kwargs))
