@@ -32,6 +32,15 @@ REFERENCE_STATE_DICT = FIXTURES / "ref_b1_128x160_seed0_state_dict.npz"
 REFERENCE_IO = FIXTURES / "ref_b1_128x160_seed0_io.npz"
 
 
+def xla_flags_with_devices(devices: int, flags: str | None = None) -> str:
+    """XLA_FLAGS for a subprocess on `devices` fake CPU devices: the session's own flags (an
+    instruction-set cap such as --xla_cpu_max_isa=AVX2, the cpu_flags defaults) kept, any
+    device count replaced."""
+    flags = os.environ.get("XLA_FLAGS", "") if flags is None else flags
+    kept = [f for f in flags.split() if not f.lstrip("-").startswith("xla_force_host_platform_device_count")]
+    return " ".join(kept + [f"--xla_force_host_platform_device_count={devices}"])
+
+
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     if not SHARED.is_dir():

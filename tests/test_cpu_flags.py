@@ -45,3 +45,16 @@ def test_malloc_tuning_applies_on_glibc():
     from tofjax import cpu_flags
 
     assert cpu_flags.tune_malloc() == (platform.libc_ver()[0] == "glibc")
+
+
+def test_host_report_names_the_cpu_and_what_xla_may_use(tmp_path):
+    zen3 = tmp_path / "cpuinfo"
+    zen3.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
+                    "model name\t: AMD EPYC 7763 64-Core Processor\n"
+                    "flags\t\t: fpu sse4_2 avx avx2 fma bmi2\n\nprocessor\t: 1\nflags\t\t: other\n")
+    line = cpu_flags.host_report({"XLA_FLAGS": ""}, str(zen3))
+    assert line.startswith("AMD EPYC 7763 64-Core Processor (AuthenticAMD family 25 model 1)")
+    assert "vector ISA: sse4_2 avx avx2 fma;" in line and "XLA may use: SSE4_2, AVX, AVX2 (no" in line
+    capped = cpu_flags.host_report({"XLA_FLAGS": "--foo --xla_cpu_max_isa=AVX"}, str(zen3))
+    assert "XLA may use: SSE4_2, AVX (--xla_cpu_max_isa=AVX)" in capped
+    assert "unknown CPU" in cpu_flags.host_report({}, str(tmp_path / "missing"))

@@ -13,6 +13,7 @@ import sys
 
 import pytest
 
+from tests.conftest import xla_flags_with_devices
 from tofjax.logging_utils import read_jsonl
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -40,7 +41,7 @@ def _train_cmd(workdir, root, *extra):
 
 
 def _env(devices: int) -> dict:
-    return {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
+    return {**os.environ, "XLA_FLAGS": xla_flags_with_devices(devices),
             "JAX_PLATFORMS": "cpu", "PYTHONPATH": REPO}
 
 

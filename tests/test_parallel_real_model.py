@@ -1,6 +1,18 @@
 """Data parallelism with the real ToFormer: one train step on 4 fake CPU devices equals the same
-step on 1 device for the same global batch (loss, gradient norm, BatchNorm running statistics
-of every layer, masked EdgeConv ones included, and the updated parameters)."""
+step on 1 device for the same global batch, to within what float32 rounding does to that step on
+the machine that runs the test, and three planted data-parallel bugs fail the same judgement.
+
+The bound is not a number observed on one machine (it was 1e-5, set on Intel Xeons, and an AVX2
+AMD EPYC failed it at 5.7e-5): tests/dp_step_check.py runs the 1-device step on the same batch
+in 4 sample orders, mathematically the same step summed in other orders, and `noise` is the
+largest distance between two of them. The 4-device step is another summation order, so its
+distance from the 1-device step must stay within a few times that (K, with a floor of 8 ulp for
+scalars whose reorderings happen to round alike).
+
+Figures on a 2-core Intel Xeon (relative L2 distances; noise / 4-device step / planted bugs):
+loss 8e-8 / 0 / 1.2e-3; BatchNorm statistics 3.9e-7 / 3.7e-7 / 2.5e-2 to 4.7e-2; gradient
+1.7e-3 / 1.1e-4 / 0.64 to 0.86. With --xla_cpu_max_isa=AVX2 the reorderings' gradient-norm
+noise is 9.9e-5, above the 5.7e-5 at which the old fixed bound failed on an AMD EPYC."""
 
 from __future__ import annotations
 
@@ -9,63 +21,65 @@ import os
 import subprocess
 import sys
 
+import pytest
+
+from tests.conftest import xla_flags_with_devices
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-SCRIPT = r"""
-import json, sys
-import jax, numpy as np
-sys.path.insert(0, sys.argv[1])
-from standin import load_config
-from tofjax import parallel
-from tofjax.training import train
-from tofjax.models import toformer
-from tofjax.models.toformer import example_batch
-
-assert jax.device_count() == 4
-config = load_config("laser_tof")
-config.data.height, config.data.width, config.data.num_points = 32, 48, 64
-config.batch_size = 4
-# Scaled point features: with the raw pixel offsets the first kNN has float32 ties (README,
-# "Parity") that the two summation orders of the stem's BatchNorm break differently (6 of 5120
-# neighbour indices here), and the reference init carries such swaps to the loss (3e-4). This test
-# is about the data-parallel step, not about ties.
-config.model.point_features = "scaled"
-model = toformer.build_model(config)
-# On the host: the step donates its state, which may alias the arrays it was put from.
-init = jax.device_get(train.create_train_state(jax.random.PRNGKey(0), config, model, 10))
-batch = example_batch(4, 32, 48, 64, seed=1, valid_points=50)  # padding points too
-weights = jax.numpy.asarray([0.8, 0.16, 0.04])
-results = {}
-for n in (1, 4):
-    mesh = jax.make_mesh((n,), ("data",), axis_types=(jax.sharding.AxisType.Auto,),
-                         devices=jax.devices()[:n])
-    state = parallel.replicate(init, mesh)
-    step = train.make_train_step(model, config, 10, mesh)
-    state, m = step(state, parallel.shard_batch(batch, mesh), weights, jax.random.PRNGKey(3))
-    results[n] = jax.device_get((m["loss"], m["grad_norm"], state.batch_stats, state.params))
-def worst(a, b):
-    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
-    return max(float(np.abs(x - y).max() / max(1.0, np.abs(y).max())) for x, y in zip(la, lb))
-(l1, g1, s1, p1), (l4, g4, s4, p4) = results[1], results[4]
-moved = max(float(np.abs(x - y).max()) for x, y in zip(jax.tree.leaves(p4), jax.tree.leaves(p1)))
-print(json.dumps({"loss_1": float(l1), "loss_4": float(l4), "grad_norm_1": float(g1),
-                  "grad_norm_4": float(g4), "stats": worst(s4, s1), "params_abs": moved,
-                  "lr": float(train.learning_rate_fn(config, 10)(0)),
-                  "n_stats": len(jax.tree.leaves(s1))}))
-"""
+CHECK = os.path.join(REPO, "tests", "dp_step_check.py")
+# The 4-device step may be this many times farther from the 1-device step than the farthest of
+# the 6 pairs of reorderings (same kind of rounding; the max of 6 draws is already a high one).
+K = 4.0
+# Scalars (the loss) whose 4 reorderings may all round alike: the loss is a mean over N ~ 6k
+# pixels x 3 scales, and a pairwise float32 sum of N terms rounds by up to ~log2(N) / 2 ulp.
+FLOOR = 8 * 2.0**-23
+# Above this the step itself is chaotic in float32 on this machine and the comparison says nothing.
+NOISE_CEILING = 1e-2
 
 
-def test_four_devices_equal_one_with_the_real_model():
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
-           "PYTHONPATH": REPO}
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, os.path.join(REPO, "tests")], env=env,
-                          cwd=REPO, capture_output=True, text=True, timeout=900)
+def failures(result: dict, variant: str) -> list[str]:
+    """What makes `variant` differ from the 1-device step by more than float32 noise."""
+    got, noise = result["variants"][variant], result["noise"]
+    out = [f"{q}: {got[q]:.3g} > {K:g} x noise {n:.3g}" for q, n in noise.items() if got[q] > K * n + FLOOR]
+    # AdamW's first update is lr * m / (sqrt(v) + eps) with |m| / sqrt(v) <= 1: two equivalent
+    # steps move a weight at most 2 lr apart (where g is float32 noise around 0 and its sign
+    # differs); 1e-6 covers the rounding of weights up to |w| ~ 8.
+    if got["params_max_abs"] > 2 * result["lr"] + 1e-6:
+        out.append(f"params moved {got['params_max_abs']:.3g} apart > 2 lr = {2 * result['lr']:.3g}")
+    return out
+
+
+@pytest.fixture(scope="module")
+def result():
+    env = {**os.environ, "XLA_FLAGS": xla_flags_with_devices(4), "PYTHONPATH": REPO}
+    proc = subprocess.run([sys.executable, CHECK, "no_grad_mean", "local_batchnorm", "wrong_split"], env=env,
+                          cwd=REPO, capture_output=True, text=True, timeout=1500)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    r = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert r["n_stats"] > 100  # every BatchNorm's mean and var
-    assert abs(r["loss_4"] - r["loss_1"]) <= 1e-5 * abs(r["loss_1"])
-    assert abs(r["grad_norm_4"] - r["grad_norm_1"]) <= 1e-5 * r["grad_norm_1"]
-    assert r["stats"] < 1e-5, r
-    # AdamW's first step moves each weight by ~lr * sign(g): where g is float32 noise around 0
-    # the two summation orders may pick opposite signs (the reference fixture's own rule).
-    assert r["params_abs"] <= 2 * r["lr"] + 1e-6, r
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_four_devices_equal_one_within_float32_noise_and_planted_bugs_do_not(result):
+    # One test, not four: the check compiles the full model five times, once for all.
+    assert result["n_stats"] > 100  # every BatchNorm's mean and var
+    for q, n in result["noise"].items():
+        assert n < NOISE_CEILING, (q, result["noise"])
+    assert failures(result, "correct") == [], result
+    for bug in ("no_grad_mean", "local_batchnorm", "wrong_split"):
+        found = failures(result, bug)
+        assert found, (bug, result)
+        # ... by orders of magnitude on the loss or the BatchNorm statistics, not at the margin.
+        margin = max(result["variants"][bug][q] / (K * result["noise"][q] + FLOOR) for q in ("loss", "batch_stats"))
+        assert margin > 100, (bug, margin, result)
+
+
+def test_the_judgement_itself():
+    """`failures` on made-up figures: within K x noise passes, beyond it fails, as does a
+    weight moved more than 2 lr."""
+    noise = {"loss": 1e-7, "grad": 1e-3}
+    base = {"noise": noise, "lr": 1e-5, "variants": {}}
+    base["variants"]["ok"] = {"loss": 0.0, "grad": 3.9e-3, "params_max_abs": 2e-5}
+    base["variants"]["grad"] = {"loss": 0.0, "grad": 4.1e-3 + FLOOR, "params_max_abs": 2e-5}
+    base["variants"]["moved"] = {"loss": 0.0, "grad": 1e-3, "params_max_abs": 2.2e-5}
+    assert failures(base, "ok") == []
+    assert [f.split(":")[0] for f in failures(base, "grad")] == ["grad"]
+    assert failures(base, "moved")[0].startswith("params moved")

@@ -18,6 +18,7 @@ import time
 import numpy as np
 import pytest
 
+from tests.conftest import xla_flags_with_devices
 from standin import REPO, TinyNet, loader_fn_for, make_records, tiny_config
 from tofjax.training import checkpointing, preemption, train
 from tofjax import errors
@@ -40,7 +41,7 @@ def _free_port() -> int:
 
 def _env(devices: int = 1) -> dict:
     return {**os.environ, "PYTHONPATH": os.pathsep.join([REPO, HERE]), "JAX_PLATFORMS": "cpu",
-            "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+            "XLA_FLAGS": xla_flags_with_devices(devices)}
 
 
 def _start(workdir, root, steps, *args, devices=1):

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from tests.conftest import xla_flags_with_devices
 from standin import REPO, TinyNet, loader_fn_for, make_records, tiny_config
 from tofjax.training import train
 from tofjax import errors
@@ -172,7 +173,7 @@ def test_learning_rate_schedule_linear_warmup():
 
 def test_four_fake_devices_match_one(tmp_path):
     _train(tmp_path / "one", 2, checkpoint_every_steps=100)
-    _run_subprocess(tmp_path / "four", 2, env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"},
+    _run_subprocess(tmp_path / "four", 2, env_extra={"XLA_FLAGS": xla_flags_with_devices(4)},
                     checkpoint_every_steps=100)
     with open(tmp_path / "four" / "device_count.txt") as f:
         assert f.read() == "4"

@@ -110,3 +110,56 @@ def tune_malloc() -> bool:
     except (OSError, AttributeError):
         return False
     return bool(mallopt(M_MMAP_MAX, 0)) and bool(mallopt(M_TRIM_THRESHOLD, 2**31 - 1))
+
+
+# XLA:CPU's --xla_cpu_max_isa levels, lowest first, and the cpuinfo flags each one adds.
+ISA_LEVELS = (("SSE4_2", ("sse4_2",)), ("AVX", ("avx",)), ("AVX2", ("avx2", "fma")),
+              ("AVX512", ("avx512f", "avx512bw", "avx512dq", "avx512vl")),
+              ("AVX512_VNNI", ("avx512_vnni",)), ("AVX512_BF16", ("avx512_bf16",)),
+              ("AMX", ("amx_tile", "amx_int8", "amx_bf16")))
+
+
+def host_report(environ=None, cpuinfo_path: str = "/proc/cpuinfo") -> str:
+    """One line naming the CPU, its vector ISA, and the part of it XLA:CPU may use: the
+    host's features up to `--xla_cpu_max_isa` in XLA_FLAGS (all of them without a cap).
+    Float32 reductions (convolution gradients, sums) round by the vector width and kernels
+    XLA picks, so a numeric result is tied to this line (.ci/run prints it first)."""
+    environ = os.environ if environ is None else environ
+    first: dict[str, str] = {}
+    try:
+        with open(cpuinfo_path, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                first.setdefault(key.strip(), " ".join(value.split()))
+    except OSError:
+        pass
+    model = first.get("model name", "unknown CPU")
+    if "vendor_id" in first:
+        model += f" ({first['vendor_id']} family {first.get('cpu family', '?')} model {first.get('model', '?')})"
+    flags = set(first.get("flags", "").split())
+    cap = next((item.split("=", 1)[1] for item in environ.get("XLA_FLAGS", "").split()
+                if item.lstrip("-").startswith("xla_cpu_max_isa=")), None)
+    have, usable = [], []
+    allowed = True
+    for level, needed in ISA_LEVELS:
+        present = [f for f in needed if f in flags]
+        have += present
+        if allowed and present:
+            usable.append(level)
+        if cap is not None and level.upper() == cap.upper():
+            allowed = False
+    return (f"{model}, {os.cpu_count()} cores; vector ISA: {' '.join(have) or 'none found'}; "
+            f"XLA may use: {', '.join(usable) or 'baseline'} "
+            f"({'--xla_cpu_max_isa=' + cap if cap else 'no --xla_cpu_max_isa cap'}); "
+            f"jaxlib {_jaxlib_release()}")
+
+
+def _jaxlib_release() -> str:
+    try:
+        return metadata.version("jaxlib")
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+if __name__ == "__main__":  # python -m tofjax.cpu_flags: the host line of .ci/run
+    print(host_report())
