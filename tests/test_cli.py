@@ -282,40 +282,34 @@ def test_hyphenated_and_underscored_flags_are_the_same(tmp_path):
     assert all(open(tmp_path / "a" / f, "rb").read() == open(tmp_path / "b" / f, "rb").read() for f in a)
 
 
-class _FakeTensor:
-    def __init__(self, a):
-        self.a = a
-
-    def detach(self):
-        return self
-
-    def cpu(self):
-        return self
-
-    def numpy(self):
-        return self.a
-
-
 def test_convert_torch_checkpoints_without_net_or_truncated(tmp_path, capsys, monkeypatch):
+    """One-line errors naming the file; none of them needs torch (the zip format is read as data,
+    tofjax.interop.torch_checkpoint)."""
+    import pickle
     import sys
-    import types
+    import zipfile
 
-    pt = tmp_path / "model_00080.pt"
-    pt.write_bytes(b"PK\x03\x04 truncated")
+    def torch_zip(name, obj):
+        path = tmp_path / name
+        with zipfile.ZipFile(path, "w") as z:
+            z.writestr(f"{path.stem}/data.pkl", pickle.dumps(obj, protocol=2))
+        return path
+
+    truncated = tmp_path / "model_00080.pt"
+    truncated.write_bytes(b"PK\x03\x04 truncated")
+    legacy = tmp_path / "legacy.pt"
+    legacy.write_bytes(pickle.dumps({"net": {}}, protocol=2))
+    monkeypatch.setitem(sys.modules, "torch", None)  # torch not installed
     cases = [
-        (lambda *a, **k: {"epoch": 80, "optimizer": {"lr": 1e-4}}, "no 'net'"),
-        (lambda *a, **k: {"net": _FakeTensor(np.zeros(3))}, "not a state dict"),
-        (lambda *a, **k: (_ for _ in ()).throw(RuntimeError(
-            "PytorchStreamReader failed reading zip archive: failed finding central directory")), "truncated"),
+        (torch_zip("no_net.pt", {"epoch": 80, "optimizer": {"lr": 1e-4}}), "no 'net'"),
+        (torch_zip("net_list.pt", {"net": [1, 2, 3]}), "is a list, not a state dict"),
+        (truncated, "truncated or corrupt"),
+        (legacy, "legacy (pre-1.6, non-zip) format, which only torch reads"),
     ]
-    for load, msg in cases:
-        monkeypatch.setitem(sys.modules, "torch", types.SimpleNamespace(load=load))
+    for pt, msg in cases:
         assert convert.main(["--torch", str(pt), "--out", str(tmp_path / "conv")]) == 2
         line = _one_error(capsys, "tofjax convert")
         assert str(pt) in line and msg in line, line
-    monkeypatch.setitem(sys.modules, "torch", None)  # torch not installed
-    assert convert.main(["--torch", str(pt), "--out", str(tmp_path / "conv")]) == 2
-    assert "needs torch" in _one_error(capsys, "tofjax convert")
     assert not (tmp_path / "conv").exists()
 
 

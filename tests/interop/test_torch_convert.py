@@ -50,9 +50,9 @@ def test_missing_unexpected_and_misshaped_keys_are_named(state_dict):
         torch_convert.convert_state_dict(bad, model_config(), source="bad.npz")
     msg = str(info.value)
     assert "bad.npz" in msg and "\n" not in msg
-    assert "missing: decoder.conv_disp1.conv.bias" in msg
-    assert "unexpected: decoder.extra.weight" in msg
-    assert "mis-shaped: encoder.rgb_init.0.weight" in msg
+    assert "missing 1 (decoder.conv_disp1.conv.bias)" in msg
+    assert "unexpected 1 (decoder.extra.weight)" in msg
+    assert "mis-shaped 1 (encoder.rgb_init.0.weight (48, 4, 3, 3)" in msg
 
 
 def test_bad_files(tmp_path):
@@ -67,7 +67,8 @@ def test_bad_files(tmp_path):
 
 
 def test_torch_checkpoint_with_net(state_dict, tmp_path):
-    """A reference training checkpoint ({"net": state_dict, ...}, DataParallel prefixes)."""
+    """A reference training checkpoint ({"net": state_dict, ...}, DataParallel prefixes), written
+    by torch (tests/interop/test_torch_checkpoint.py reads a committed one without torch)."""
     torch = pytest.importorskip("torch", reason="the optional torch extra reads .pt files")
     net = {f"module.{k}": torch.from_numpy(np.array(v)) for k, v in state_dict.items()}
     path = tmp_path / "model_00080.pt"

@@ -1,6 +1,13 @@
 """`tofjax convert --torch CKPT --out WORKDIR [--config C]`: a reference (torch) checkpoint ->
 an orbax checkpoint at step 0 of WORKDIR, with a fresh AdamW state, ready for eval, predict or
-fine-tuning with `tofjax train --workdir WORKDIR` (the data then starts from the beginning)."""
+fine-tuning with `tofjax train --workdir WORKDIR` (the data then starts from the beginning).
+
+`tofjax convert --torch CKPT --keys [--config C]` writes nothing: it lists every key of CKPT that
+the config's model is missing, does not expect, or expects in another shape (the error of a
+failed conversion counts them and names a few).
+
+A `.pt`/`.pth` is read as data only (tofjax.interop.torch_checkpoint): a file whose pickle
+names anything but tensors and plain containers is refused, and nothing of it runs."""
 
 from __future__ import annotations
 
@@ -18,6 +25,8 @@ def _define(fv):
 
     flags.DEFINE_string("torch", None, "reference state dict: .npz, or .pt/.pth (needs torch)", flag_values=fv)
     flags.DEFINE_string("out", None, "workdir to create", flag_values=fv)
+    flags.DEFINE_bool("keys", False, "list every missing, unexpected and mis-shaped key; write nothing",
+                      flag_values=fv)
 
 
 @one_line_errors("tofjax convert")
@@ -25,9 +34,12 @@ def main(argv: list[str]) -> int:
     if not any(a == "--config" or a.startswith("--config=") for a in argv):
         argv = ["--config", DEFAULT_CONFIG] + list(argv)
     fv = parse("tofjax convert", argv, _define, with_config=True, doc=__doc__)
-    require(fv, "torch", "out")
+    require(fv, "torch")
     if not os.path.isfile(fv.torch):
         raise UsageError(f"--torch {fv.torch}: no such file")
+    if fv.keys:
+        return _list_keys(fv)
+    require(fv, "out")
     import jax
     import jax.numpy as jnp
 
@@ -54,3 +66,15 @@ def main(argv: list[str]) -> int:
     n = sum(x.size for x in jax.tree.leaves(params))
     print(f"tofjax convert: {fv.torch} -> {checkpointing.checkpoint_dir(fv.out)}/0 ({n:,} parameters)")
     return 0
+
+
+def _list_keys(fv) -> int:
+    from tofjax.interop.torch_convert import key_mismatches, load_state_dict
+    from tofjax.models import toformer
+
+    mismatches = key_mismatches(load_state_dict(fv.torch), toformer.model_config_from(fv.config))
+    for kind, keys in mismatches.items():
+        print(f"{kind}: {len(keys)}")
+        for key in keys:
+            print(f"  {key}")
+    return 0 if not any(mismatches.values()) else 1

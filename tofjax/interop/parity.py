@@ -21,7 +21,7 @@ def load_io(path: str) -> dict[str, np.ndarray]:
     """Read an IO fixture; one-line errors for a missing file or missing inputs."""
     if not os.path.isfile(path):
         raise MissingFileError(f"{path}: no such IO file")
-    with np.load(path) as data:
+    with np.load(path, allow_pickle=False) as data:
         io = {k: np.asarray(data[k]) for k in data.files}
     missing = [k for k in ("rgb", "dep", "pc") if k not in io]
     if missing:

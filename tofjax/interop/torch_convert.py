@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import os
 import re
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import jax
 import numpy as np
 
-from tofjax.errors import InputError, MissingExtraError, MissingFileError
+from tofjax.errors import InputError, MissingFileError
+from tofjax.interop import torch_checkpoint
 
 # Keys of the reference state dict that its forward pass never uses.
 _UNUSED_PATTERNS = (
@@ -45,28 +46,20 @@ def is_known_unused(key: str, state_dict: Mapping[str, np.ndarray]) -> bool:
 
 def load_state_dict(path: str) -> dict[str, np.ndarray]:
     """Read a reference state dict: `.npz` keyed by torch names, or a torch `.pt`/`.pth`
-    (a checkpoint dict holding `net`, or a bare state dict; needs the `torch` extra)."""
+    (a checkpoint dict holding `net`, or a bare state dict). Neither may hold code: `.npz`
+    arrays load without pickle, and `.pt` files through tofjax.interop.torch_checkpoint's
+    allowlist (tensors and plain data; no torch needed for the zip format)."""
     if not os.path.isfile(path):
         raise MissingFileError(f"{path}: no such state-dict file")
     if path.endswith(".npz"):
         try:
-            with np.load(path) as data:
+            with np.load(path, allow_pickle=False) as data:
                 return {k: np.asarray(data[k]) for k in data.files}
-        except Exception as exc:  # zipfile / pickle errors say little about the file
-            raise InputError(f"{path}: not a readable .npz state dict ({exc})") from None
+        except Exception as exc:  # zipfile / object-array errors say little about the file
+            raise InputError(f"{path}: not a readable .npz state dict ({type(exc).__name__}: "
+                             f"{str(exc)[:160]})") from None
     if path.endswith((".pt", ".pth")):
-        try:
-            import torch
-        except ImportError:
-            raise MissingExtraError(f"{path}: reading torch checkpoints needs torch "
-                              "(pip install 'tofjax[torch]'), or export the state dict to .npz") from None
-        try:
-            obj = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as exc:  # truncated zip, bad pickle, ...: torch's messages omit the file
-            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-            raise InputError(f"{path}: not a readable torch checkpoint (truncated or corrupt? "
-                             f"{type(exc).__name__}: {msg[:160]})") from None
-        return _state_dict_of(obj, path)
+        return _state_dict_of(torch_checkpoint.load(path), path)
     raise InputError(f"{path}: unknown state-dict format (expected .npz, .pt or .pth)")
 
 
@@ -79,13 +72,20 @@ def _state_dict_of(obj, path: str) -> dict[str, np.ndarray]:
         where = path
     if not isinstance(obj, Mapping):
         raise InputError(f"{where} is a {type(obj).__name__}, not a state dict (save model.state_dict())")
-    not_tensors = [k for k, v in obj.items() if not hasattr(v, "detach")]
+    not_tensors = [k for k, v in obj.items() if not isinstance(v, np.ndarray)]
     if not_tensors:
-        keys = ", ".join(sorted(map(str, obj))[:6]) + (", ..." if len(obj) > 6 else "")
         raise InputError(f"{where}: not a state dict of tensors and no 'net' entry "
-                         f"(keys: {keys}); expected the reference's checkpoint with 'net' or a bare state dict")
+                         f"(keys: {summarise(sorted(map(str, obj)), 6)}); expected the reference's "
+                         "checkpoint with 'net' or a bare state dict")
     # DataParallel checkpoints prefix every key with "module.".
-    return {k.removeprefix("module."): v.detach().cpu().numpy() for k, v in obj.items()}
+    return {str(k).removeprefix("module."): v for k, v in obj.items()}
+
+
+def summarise(items: Sequence[str], first: int = 5) -> str:
+    """A list for a one-line error: 'N (a, b, c, ...)' with the first few named."""
+    items = list(items)
+    more = ", ..." if len(items) > first else ""
+    return f"{len(items)} ({', '.join(items[:first])}{more})"
 
 
 def torch_key(collection: str, path: tuple[str, ...]) -> str:
@@ -152,12 +152,8 @@ def variable_shapes(cfg) -> dict:
     return jax.eval_shape(lambda: ToFormer(cfg).init(jax.random.key(0), batch))
 
 
-def convert_state_dict(state_dict: Mapping[str, np.ndarray], cfg, source: str = "state dict"):
-    """Reference state dict -> {"params": ..., "batch_stats": ...} of numpy float32 arrays.
-
-    Raises ValueError naming every missing, unexpected or mis-shaped key (known unused keys,
-    e.g. `decoder.dec2.*`, are ignored).
-    """
+def _match(state_dict: Mapping[str, np.ndarray], cfg) -> tuple[dict, dict[str, list[str]]]:
+    """(variables converted so far, {"missing"|"unexpected"|"mis-shaped": keys})."""
     shapes = variable_shapes(cfg)
     variables: dict = {}
     missing, misshaped, used = [], [], set()
@@ -175,11 +171,31 @@ def convert_state_dict(state_dict: Mapping[str, np.ndarray], cfg, source: str = 
                 continue
             _set(variables, (collection,) + path, value)
     unexpected = sorted(k for k in state_dict if k not in used and not is_known_unused(k, state_dict))
-    problems = [f"{name}: {', '.join(keys)}" for name, keys in
-                (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)) if keys]
+    return variables, {"missing": missing, "unexpected": unexpected, "mis-shaped": misshaped}
+
+
+def key_mismatches(state_dict: Mapping[str, np.ndarray], cfg) -> dict[str, list[str]]:
+    """Every missing, unexpected and mis-shaped key of `state_dict` for `ToFormer(cfg)`, in full
+    (`tofjax convert --torch FILE --keys` prints them)."""
+    return _match(state_dict, cfg)[1]
+
+
+def convert_state_dict(state_dict: Mapping[str, np.ndarray], cfg, source: str = "state dict"):
+    """Reference state dict -> {"params": ..., "batch_stats": ...} of numpy float32 arrays.
+
+    Raises ValueError (one line) counting the missing, unexpected and mis-shaped keys and naming
+    the first few of each; `key_mismatches` lists them all. Known unused keys (e.g.
+    `decoder.dec2.*`) are ignored.
+    """
+    variables, mismatches = _match(state_dict, cfg)
+    problems = [f"{name} {summarise(keys, SHOWN_KEYS)}" for name, keys in mismatches.items() if keys]
     if problems:
-        raise InputError(f"{source} does not match the ToFormer config: " + "; ".join(problems))
+        raise InputError(f"{source} does not match the ToFormer config: " + "; ".join(problems)
+                         + f" (every key: tofjax convert --torch {source} --keys)")
     return variables
+
+
+SHOWN_KEYS = 4  # keys named per kind in the one-line error
 
 
 def load_reference_variables(path: str, cfg):

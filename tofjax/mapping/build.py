@@ -80,7 +80,7 @@ def load_grid(path: str):
     from tofjax.errors import DataError
 
     try:
-        with np.load(path) as z:
+        with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except (OSError, ValueError) as e:
         raise DataError(f"{path}: cannot read the grid ({type(e).__name__})") from None
