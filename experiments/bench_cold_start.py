@@ -39,6 +39,7 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", None)  # a cold start: nothing cached
+    from tofjax.evaluation.evaluate import Evaluator
     from tofjax.training import train
     from tofjax.models.toformer import ABLATION_ROWS
 
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
     imported = time.perf_counter() - start
     with tempfile.TemporaryDirectory() as workdir:
         t0 = time.perf_counter()
-        train.train_and_evaluate(cfg, workdir, progress=False)
+        train.train_and_evaluate(cfg, workdir, progress=False, make_evaluator=Evaluator)
         trained = time.perf_counter() - t0
         with open(os.path.join(workdir, "train.jsonl")) as f:
             rows = [json.loads(line) for line in f]

@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from tofjax.groundtruth import apply_occlusion_filter, project_points, simulated_gt
-from tofjax.groundtruth.study import static_vs_motion, study_table
+from tofjax.studies.gt_motion import static_vs_motion, study_table
 
 
 def _best(fn, repeat=3):
@@ -91,7 +91,7 @@ def main() -> None:
     t = _best(lambda: simulated_gt(scene, poses, intrinsics_for_size(120, 160), 120, 160, 0), repeat=1)
     print(f"- simulated_gt, hall, 10 poses x 2 scans x 10k points, 160x120: {t:.2f} s")
     if not args.quick:
-        print("\n## static vs motion (CPU scale, defaults of tofjax.groundtruth.study)\n")
+        print("\n## static vs motion (CPU scale, defaults of tofjax.studies.gt_motion)\n")
         res = [static_vs_motion(k, 0) for k in ("corridor", "hall", "stairs", "courtyard")]
         print(study_table(res))
 

@@ -1,5 +1,11 @@
-"""The import graph of the package: every import (function-level ones included) goes to a module
-of the same or a lower layer, and no chain of imports comes back to where it started."""
+"""The import graph of the package: every import, function-level ones included, goes to a
+package of a lower layer (or stays in its own package), and no chain of imports comes back to
+where it started.
+
+The unit is the package (tofjax.training, tofjax.evaluation, ...; a root module is its own): a
+lower package never knows a higher one, lazily or not. Where a lower part needs a higher one at
+run time, the caller hands it in (training validates with the evaluator `tofjax train` passes).
+"""
 
 from __future__ import annotations
 
@@ -10,27 +16,28 @@ import pytest
 
 PACKAGE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tofjax")
 
-# Lowest first. A module belongs to the layer that names it, else to the first layer with a prefix
-# of its name.
+# Lowest first; each entry a top-level package or root module of tofjax.
 LAYERS = [
-    # 0: building blocks without a model or a dataset
-    ("tofjax.errors", "tofjax.cpu_flags", "tofjax.logging_utils", "tofjax.parallel", "tofjax.ops"),
-    # 1: the network, the data it reads, and what scores it: loss, metrics, classical fills
-    ("tofjax.models", "tofjax.data", "tofjax.training.losses", "tofjax.training.preemption",
-     "tofjax.evaluation.metrics", "tofjax.evaluation.baselines"),
-    # 2: what is built on the data and the network's variables
-    ("tofjax.groundtruth", "tofjax.training.checkpointing", "tofjax.evaluation.report",
-     "tofjax.data.synthetic_dataset"),  # (the dataset writer: its GT may be a reconstruction)
-    # 3: a trained run, restored for prediction
+    ("tofjax.errors",),
+    # building blocks without a model or a dataset
+    ("tofjax.cpu_flags", "tofjax.logging_utils", "tofjax.parallel", "tofjax.ops"),
+    # the network; the reconstruction-based ground truth (geometry on point clouds and poses)
+    ("tofjax.models", "tofjax.groundtruth"),
+    # the data: datasets, loaders, ToF / SLAM simulation, synthetic scenes and their GT
+    ("tofjax.data",),
+    # training (state, step, loop, checkpoints, loss); the shipped configs
+    ("tofjax.training", "tofjax.configs"),
+    # a trained run, restored for prediction
     ("tofjax.inference",),
-    # 4: evaluation, then training (which validates with it), then seeds side by side
-    ("tofjax.evaluation.evaluate",),
-    ("tofjax.training.train",),
-    ("tofjax.training.multiseed",),
-    # 7: tools built on training, evaluation and inference
-    ("tofjax.configs", "tofjax.interop", "tofjax.export", "tofjax.mapping", "tofjax.studies"),
-    # 8: the command line
-    ("tofjax.commands", "tofjax.cli", "tofjax.__main__"),
+    # scoring: metrics, baselines, the evaluator, reports
+    ("tofjax.evaluation",),
+    # tools built on training, evaluation and inference
+    ("tofjax.interop", "tofjax.mapping", "tofjax.studies"),
+    ("tofjax.export",),  # (ships converted reference weights: interop)
+    # the command line
+    ("tofjax.commands",),
+    ("tofjax.cli",),
+    ("tofjax.__main__",),
 ]
 
 
@@ -53,16 +60,16 @@ ROOT_MODULES = {"tofjax", "tofjax.__main__", "tofjax.cli", "tofjax.cpu_flags", "
                 "tofjax.inference", "tofjax.logging_utils", "tofjax.parallel"}
 
 
+def top(module: str) -> str:
+    """The package (or root module) a module belongs to: tofjax.training.train -> tofjax.training."""
+    return ".".join(module.split(".")[:2])
+
+
 def _layer(module: str) -> int:
-    if module in DOCSTRING_PACKAGES:
-        return 0
-    for i, prefixes in enumerate(LAYERS):  # a module named itself wins over its package's layer
-        if module in prefixes:
+    for i, names in enumerate(LAYERS):
+        if top(module) in names:
             return i
-    for i, prefixes in enumerate(LAYERS):
-        if any(module.startswith(p + ".") for p in prefixes):
-            return i
-    raise AssertionError(f"{module} is in no layer of tests/test_layering.py: place it")
+    raise AssertionError(f"{top(module)} is in no layer of tests/test_layering.py: place it")
 
 
 def _imports(name: str, path: str, known: dict) -> set[str]:
@@ -99,10 +106,19 @@ def _graph() -> dict[str, set[str]]:
     return GRAPH
 
 
-def test_no_upward_import():
-    upward = [f"{m} (layer {_layer(m)}) imports {t} (layer {_layer(t)})"
-              for m, targets in sorted(_graph().items()) for t in sorted(targets) if _layer(t) > _layer(m)]
-    assert not upward, "\n".join(upward)
+def test_no_import_reaches_a_higher_or_equal_package():
+    wrong = [f"{m} (layer {_layer(m)}) imports {t} (layer {_layer(t)})"
+             for m, targets in sorted(_graph().items()) for t in sorted(targets)
+             if top(t) != top(m) and _layer(t) >= _layer(m)]
+    assert not wrong, "\n".join(wrong)
+
+
+def test_function_level_imports_are_counted(tmp_path):
+    """A lazy import inside a function is an import (the two that once hid upward this way)."""
+    f = tmp_path / "m.py"
+    f.write_text("def g():\n    if True:\n        from tofjax.evaluation.evaluate import Evaluator\n")
+    known = {"tofjax.training.m": str(f), "tofjax.evaluation.evaluate": "", "tofjax.evaluation": ""}
+    assert _imports("tofjax.training.m", str(f), known) == {"tofjax.evaluation.evaluate"}
 
 
 def test_no_import_cycle():

@@ -285,3 +285,13 @@ def test_paper_recipe_switches_at_the_right_global_steps(tmp_path):
                                [expected[s] for s in range(1, 81)], rtol=1e-6)
     assert rows[28]["lr"] == pytest.approx(base) and rows[29]["lr"] == pytest.approx(base / 2)
     assert rows[73]["lr"] == pytest.approx(base / 32)
+
+
+def test_validation_needs_the_evaluator_handed_in(tmp_path):
+    """Training sits below evaluation: with validation on, the caller passes the evaluator, and
+    without one the run stops before writing anything."""
+    cfg = tiny_config(num_train_steps=2, eval_every_epochs=1)
+    with pytest.raises(errors.ConfigError, match="config.eval_every_epochs=1: validating needs an evaluator"):
+        train.train_and_evaluate(cfg, str(tmp_path / "run"), model=TinyNet(), progress=False,
+                                 loader_fn=loader_fn_for(make_records(8, 16, 24, 8)))
+    assert not (tmp_path / "run").exists()

@@ -70,7 +70,7 @@ def main(argv: list[str]) -> int:
     if fv.steps > 0:
         config.num_train_steps = fv.steps
     print(f"[2/4] training {config.name} -> {run_dir}")
-    train.train_and_evaluate(config, run_dir, progress=fv.progress)
+    train.train_and_evaluate(config, run_dir, progress=fv.progress, make_evaluator=evaluate.Evaluator)
     print(f"[3/4] evaluating test split ({fv.protocols}) against the baselines")
     protocols = [p.strip() for p in fv.protocols.split(",") if p.strip()]
     summary = evaluate.evaluate_workdir(run_dir, split=config.data.test_split, protocols=protocols,

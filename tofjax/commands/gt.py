@@ -22,7 +22,8 @@ from tofjax.commands.common import one_line_errors, parse, require
 from tofjax.errors import UsageError
 from tofjax.groundtruth.io import read_map, read_poses, write_gt_sequence
 from tofjax.groundtruth.occlusion import OCCLUSION_FILTERS, check_occlusion_filter
-from tofjax.groundtruth.pipeline import GT_DEFAULTS, gt_from_map, simulated_scene_map
+from tofjax.data.synthetic_dataset import simulated_scene_map
+from tofjax.groundtruth.pipeline import GT_DEFAULTS, gt_from_map
 from tofjax.groundtruth.projection import check_pose
 
 PROG = "tofjax gt"

@@ -37,12 +37,13 @@ def main(argv: list[str]) -> int:
     require(fv, "workdir")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     distributed.initialize(fv)
+    from tofjax.evaluation import evaluate
     from tofjax.training import preemption, train
 
     preemption.start_peer_watchdog(fv.peer_timeout, "tofjax train")  # several processes only
 
     config = fv.config
     train.train_and_evaluate(config, fv.workdir, progress=fv.progress,
-                             allow_config_change=fv.allow_config_change)
+                             allow_config_change=fv.allow_config_change, make_evaluator=evaluate.Evaluator)
     print(f"tofjax train: done; checkpoints in {fv.workdir}/checkpoints, logs in {fv.workdir}/train.jsonl")
     return 0

@@ -28,7 +28,8 @@ from tofjax.data.laser_tof import depth_to_png16, list_sequence, make_split, wri
 from tofjax.data.slam_sim import SLAM_VARIANTS, SlamConfig, combine_tof_visual, simulate_visual_points
 from tofjax.data.synthetic import SCENE_KINDS, camera_trajectory, intrinsics_for_size, make_scene, render_frame
 from tofjax.data.tof_sim import simulate_tof
-from tofjax.errors import ConfigError, UsageError
+from tofjax import groundtruth
+from tofjax.errors import ConfigError, InputError, UsageError
 
 # What this writes at the top of `out` (and the demo's stamp of its arguments): only a folder
 # holding nothing else may be cleared by overwrite=True.
@@ -156,8 +157,7 @@ def write_sequence(out: str, i: int, kind: str, spec: DatasetSpec, progress=None
     seq = os.path.join(out, sequence_name(i, kind))
     frames = [render_frame(scene, pose, K, h, w) for pose in poses]
     if spec.gt_source == "reconstruction":
-        from tofjax.groundtruth import simulated_gt   # lazily: the GT part is optional here
-        gts = np.asarray(simulated_gt(scene, poses, K, h, w, spec.seed * 1000 + i), np.float32)
+        gts = np.asarray(groundtruth.simulated_gt(scene, poses, K, h, w, spec.seed * 1000 + i), np.float32)
     else:
         gts = np.stack([f["depth"] for f in frames])
     slam = SlamConfig(detector=spec.detector, max_points=spec.max_visual_points)
@@ -203,3 +203,19 @@ def _write_all(out: str, spec: DatasetSpec, progress: bool, warn: Callable[[str]
     write_json(os.path.join(out, "intrinsics.json"),
                {"height": spec.height, "width": spec.width, "fx": fx, "fy": fy, "cx": cx, "cy": cy})
     return split
+
+
+def simulated_scene_map(kind: str, frames: int, seed: int, *, step: float = 0.25, **options):
+    """A synthetic scene of `kind`, a camera path of `frames` poses `step` metres apart and the
+    LiDAR map scanned along it -> (world points (P,3) metres, poses (F,4,4) camera-to-world).
+    options: simulate_map's (points_per_second, scans_per_pose, range_noise)."""
+    if kind not in SCENE_KINDS:
+        raise ConfigError(f"--simulate: unknown scene kind {kind!r}; choose from {list(SCENE_KINDS)}")
+    if frames < 1:
+        raise ConfigError(f"--frames: must be >= 1, got {frames}")
+    scene = make_scene(kind, seed)
+    poses = camera_trajectory(scene, frames, seed, step=step)
+    world = groundtruth.simulate_map(scene, poses, seed, **options)
+    if len(world) == 0:
+        raise InputError(f"--simulate: no LiDAR returns in scene {kind!r}")
+    return world, poses

@@ -146,21 +146,3 @@ def simulated_gt(scene, poses, K, height: int, width: int, seed: int, **options)
     return gt_from_map(world, poses, K, height, width, occlusion_filter=opt["occlusion_filter"],
                        window=opt["window"], tau0=opt["tau0"], alpha=opt["alpha"],
                        max_depth=opt["max_depth"])
-
-
-def simulated_scene_map(kind: str, frames: int, seed: int, *, step: float = 0.25, **options):
-    """A synthetic scene of `kind`, a camera path of `frames` poses `step` metres apart and the
-    LiDAR map scanned along it -> (world points (P,3) metres, poses (F,4,4) camera-to-world).
-    options: simulate_map's (points_per_second, scans_per_pose, range_noise)."""
-    from tofjax.data.synthetic import SCENE_KINDS, camera_trajectory, make_scene
-
-    if kind not in SCENE_KINDS:
-        raise ConfigError(f"--simulate: unknown scene kind {kind!r}; choose from {list(SCENE_KINDS)}")
-    if frames < 1:
-        raise ConfigError(f"--frames: must be >= 1, got {frames}")
-    scene = make_scene(kind, seed)
-    poses = camera_trajectory(scene, frames, seed, step=step)
-    world = simulate_map(scene, poses, seed, **options)
-    if len(world) == 0:
-        raise InputError(f"--simulate: no LiDAR returns in scene {kind!r}")
-    return world, poses

@@ -163,11 +163,12 @@ def train_cell(config, workdir: str, progress: bool, hosts: list[str] | None = N
     a multi-process worker (jax.distributed: every one of them calls this); returns this call's
     wall seconds, also accumulated in WORKDIR/sweep_train_time.json (an interrupted process loses
     the part it did not record). hosts: the worker's processes' hosts, for the record."""
+    from tofjax.evaluation.evaluate import Evaluator
     from tofjax.training import train
 
     start = time.perf_counter()
     try:
-        train.train_and_evaluate(config, workdir, progress=progress)
+        train.train_and_evaluate(config, workdir, progress=progress, make_evaluator=Evaluator)
     finally:  # a stopped cell (SIGTERM) keeps the time it trained
         seconds = time.perf_counter() - start
         _add_train_time(workdir, seconds, "alone", hosts=hosts)

@@ -256,24 +256,32 @@ def total_train_steps(config, steps_per_epoch: int) -> int:
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *, model=None,
                        loader_fn: Callable | None = None, progress: bool = True,
-                       allow_config_change: bool = False) -> TrainState:
+                       allow_config_change: bool = False,
+                       make_evaluator: Callable | None = None) -> TrainState:
     """Train (resuming from WORKDIR/checkpoints if present), validate and checkpoint.
 
     model / loader_fn default to ToFormer(config.model) and tofjax.data.pipeline.make_loader; tests
     pass small stand-ins. Logs: WORKDIR/train.jsonl, WORKDIR/val.jsonl, WORKDIR/tb/.
+    make_evaluator: `(config, model, mesh, loader_fn) -> evaluator`, whose
+    `run(variables, split=, protocol=, max_batches=, progress=)` returns `(results, panels)` as
+    tofjax.evaluation.evaluate.Evaluator does (the commands pass that class). Training sits below
+    evaluation, so the caller hands it in; needed when config.eval_every_epochs > 0.
     Resuming: see `check_resume_config` (changed fields) and `restore_newest_intact` (a corrupt
     latest checkpoint). The loop itself is `run_training_loop` (also for SIGTERM / SIGINT: a
     checkpoint, then preemption.Stopped).
     """
     with preemption.stop_signals():  # from the start: a signal while restoring stops after one step
         return _train_and_evaluate(config, workdir, model=model, loader_fn=loader_fn, progress=progress,
-                                   allow_config_change=allow_config_change)
+                                   allow_config_change=allow_config_change, make_evaluator=make_evaluator)
 
 
-def _train_and_evaluate(config, workdir: str, *, model, loader_fn, progress: bool, allow_config_change: bool):
-    from tofjax.evaluation.evaluate import Evaluator
-
+def _train_and_evaluate(config, workdir: str, *, model, loader_fn, progress: bool, allow_config_change: bool,
+                        make_evaluator: Callable | None):
     validate_config(config)
+    if config.eval_every_epochs > 0 and make_evaluator is None:
+        raise ConfigError(f"config.eval_every_epochs={config.eval_every_epochs}: validating needs an evaluator; "
+                          "pass make_evaluator=tofjax.evaluation.evaluate.Evaluator (as `tofjax train` does), "
+                          "or set config.eval_every_epochs=0")
     os.makedirs(workdir, exist_ok=True)
     manager = checkpointing.make_manager(workdir, config.keep_checkpoints, config.keep_best)
     if manager.latest_step() is not None:  # another model, or silently other numbers, are refused before any work
@@ -289,7 +297,7 @@ def _train_and_evaluate(config, workdir: str, *, model, loader_fn, progress: boo
         init_state=lambda: create_train_state(init_key, config, model, spe),
         make_loader=lambda start_batch=0: make_train_loader(config, loader_fn=loader_fn, start_batch=start_batch),
         compile_ahead=p_train)
-    evaluator = Evaluator(config, model, mesh, loader_fn) if config.eval_every_epochs > 0 else None
+    evaluator = make_evaluator(config, model, mesh, loader_fn) if config.eval_every_epochs > 0 else None
     with metric_writer(workdir, "train", resume_step=start) as train_log, \
             metric_writer(workdir, "val", resume_step=start) as val_log:
 

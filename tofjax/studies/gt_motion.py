@@ -1,5 +1,8 @@
 """Static-vs-motion validation of reconstruction GT, in simulation (the paper's Sec. V, Table 3).
 
+A study of the GT pipeline (tofjax.groundtruth) on the synthetic scenes (tofjax.data.synthetic):
+it sits above both, so the GT pipeline needs no scene renderer.
+
 Protocol (scaled down for a CPU). The rig holds still at the cut-off pose P0 for
 `static_seconds`, then moves along the scene's camera path for `motion_seconds` at `speed`.
 
@@ -27,10 +30,11 @@ from scipy import ndimage
 
 from tofjax.errors import ConfigError, InputError
 
-from .lidar import LivoxPattern, accumulate_map, drift_poses, simulate_scans
-from .occlusion import apply_occlusion_filter, check_occlusion_filter, compare_depth
-from .pipeline import GT_DEFAULTS
-from .projection import project_points
+from tofjax.data.synthetic import camera_trajectory, intrinsics_for_size, make_scene, render_frame
+from tofjax.groundtruth.lidar import LivoxPattern, accumulate_map, drift_poses, simulate_scans
+from tofjax.groundtruth.occlusion import apply_occlusion_filter, check_occlusion_filter, compare_depth
+from tofjax.groundtruth.pipeline import GT_DEFAULTS
+from tofjax.groundtruth.projection import project_points
 
 __all__ = ["static_vs_motion", "refilter", "study_table", "save_figure", "depth_edge_mask", "score_gt",
            "STUDY_DEFAULTS"]
@@ -103,13 +107,6 @@ def static_vs_motion(kind: str, seed: int = 0, **options) -> dict:
       {w: {"maps": {"static", "motion"}, "scores": {pair: `score_gt` dict}}}, `points` counts
       and the options used.
     """
-    from tofjax.data.synthetic import (
-        camera_trajectory,
-        intrinsics_for_size,
-        make_scene,
-        render_frame,
-    )
-
     opt = {**STUDY_DEFAULTS, **options}
     unknown = set(options) - set(STUDY_DEFAULTS)
     if unknown:
