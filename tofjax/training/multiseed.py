@@ -35,10 +35,7 @@ from tofjax.models import toformer
 from tofjax.training import checkpointing, train
 
 
-def seed_keys(seed: int) -> tuple[jax.Array, jax.Array]:
-    """(init key, dropout base key) of a run with config.seed = seed, as train_and_evaluate draws them."""
-    init_key, dropout_base = jax.random.split(jax.random.PRNGKey(int(seed)))
-    return init_key, dropout_base
+seed_keys = train.seed_keys  # (init key, dropout base key) of config.seed, as train_and_evaluate draws them
 
 
 def stack_trees(trees: Sequence):

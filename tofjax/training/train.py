@@ -104,6 +104,15 @@ def learning_rate_fn(config: ml_collections.ConfigDict, steps_per_epoch: int) ->
     return schedule
 
 
+def seed_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """(init key, dropout base key) of a run with config.seed = seed: the run's only random keys
+    besides the data pipeline's (which takes the seed itself). Step s's dropout key is
+    fold_in(base, s). Nothing else of the config enters them, so the ablation rows of a sweep
+    share them at a seed (tests/studies/test_shared_randomness.py)."""
+    init_key, dropout_base = jax.random.split(jax.random.PRNGKey(int(seed)))
+    return init_key, dropout_base
+
+
 def create_train_state(rng: jax.Array, config: ml_collections.ConfigDict, model,
                        steps_per_epoch: int) -> TrainState:
     """Initialise model variables (jitted, on a dummy batch of the config's shapes) and AdamW.
@@ -289,7 +298,7 @@ def _train_and_evaluate(config, workdir: str, *, model, loader_fn, progress: boo
     mesh = parallel.make_mesh()
     model = model if model is not None else build_model(config)
     spe = resolve_steps_per_epoch(config)
-    init_key, dropout_base = jax.random.split(jax.random.PRNGKey(config.seed))
+    init_key, dropout_base = seed_keys(config.seed)
     abstract = lambda: abstract_train_state(config, model, spe, mesh)  # noqa: E731
     p_train = CompiledAhead(make_train_step(model, config, spe, mesh), abstract, config, mesh)
     manager, state, start, data_it = restore_or_init(

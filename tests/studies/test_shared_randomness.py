@@ -1,0 +1,79 @@
+"""What two ablation rows of a sweep share at a seed (issue 31): a paired difference between
+rows is only as precise as the randomness they share.
+
+- the initial draws: every tensor that both rows have, at the same path and shape, starts equal
+  (flax folds the module path into the key; models.batched_init keeps jax.jit(model.init)'s
+  numbers);
+- the augmented training batches, step for step (the pipeline takes config.seed and the data
+  fields; a row changes model fields only);
+- the per-step keys (drop-path): derived from config.seed alone.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from standin import load_config
+from tofjax.data.loaders import make_train_loader
+from tofjax.models import toformer
+from tofjax.studies.sweep import cell_config
+from tofjax.training import train
+
+ROWS = ("A", "F")
+
+
+def _sweep_config(root=None):
+    config = load_config("sweeps/ablation")
+    t = config.train
+    t.data.height, t.data.width, t.data.num_points = 48, 64, 32
+    t.batch_size = 2
+    if root is not None:
+        t.data.root = root
+    return config
+
+
+def _flat(tree) -> dict:
+    return {jax.tree_util.keystr(p): np.asarray(v) for p, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+@pytest.mark.slow
+def test_rows_start_every_tensor_they_share_from_the_same_draw():
+    config = _sweep_config()
+    inits = {}
+    for row in ROWS:
+        cfg = cell_config(config, row, 0)
+        state = train.create_train_state(train.seed_keys(cfg.seed)[0], cfg, toformer.build_model(cfg), 1)
+        inits[row] = {**_flat({"params": state.params}), **_flat({"batch_stats": state.batch_stats})}
+    a, f = inits["A"], inits["F"]
+    common = sorted(set(a) & set(f))
+    same_shape = [k for k in common if a[k].shape == f[k].shape]
+    differ = [k for k in same_shape if not np.array_equal(a[k], f[k])]
+    assert not differ, differ[:5]
+    # What the rows cannot share: tensors of one row only, or of another shape in the other.
+    assert len(same_shape) > 300 and len(common) - len(same_shape) < 40, (len(common), len(same_shape))
+    assert len(set(f) - set(a)) > 50  # F's own parts (3D branch, MXCA, DySPN) exist in F only
+
+
+def test_rows_see_the_same_augmented_batches_step_for_step(tiny_dataset):
+    config = _sweep_config(tiny_dataset)
+    iterators = [iter(make_train_loader(cell_config(config, row, 0))) for row in ROWS]
+    other_seed = iter(make_train_loader(cell_config(config, "A", 1)))
+    for step in range(6):  # past the first epoch boundary (6 training frames, batch 2)
+        a, f, o = next(iterators[0]), next(iterators[1]), next(other_seed)
+        assert set(a) == set(f)
+        for key in a:
+            np.testing.assert_array_equal(a[key], f[key], err_msg=f"step {step}: {key}")
+        if step == 0:
+            assert not all(np.array_equal(a[k], o[k]) for k in a)  # the seed does change them
+
+
+def test_rows_draw_the_same_per_step_keys():
+    config = _sweep_config()
+    keys = {row: train.seed_keys(cell_config(config, row, 3).seed) for row in ROWS}
+    for a, f in zip(keys["A"], keys["F"]):  # raw uint32 keys: (init, dropout base)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(f))
+    steps = [jax.random.fold_in(keys["A"][1], s) for s in range(3)]
+    assert len({tuple(np.asarray(k).tolist()) for k in steps}) == 3  # a new key every step
+    assert not np.array_equal(np.asarray(train.seed_keys(4)[1]), np.asarray(keys["A"][1]))
