@@ -26,6 +26,16 @@ def _sweep(workdir, data, cache, *extra):
     return subprocess.run(args, env=env, cwd=REPO, capture_output=True, text=True, timeout=1800)
 
 
+def _start_sweep(workdir, data, cache, *extra):
+    """_sweep's command in the background (a worker to kill)."""
+    env = {**os.environ, "PYTHONPATH": REPO, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache)}
+    args = [sys.executable, "-m", "tofjax", "sweep", "--config", SWEEP_CONFIG, "--workdir", str(workdir),
+            "--config.protocols=tof_visual", "--config.slam_rows=", f"--config.train.data.root={data}",
+            "--config.train.data.num_points=32", "--config.train.batch_size=2", "--config.train.eval_batch_size=2",
+            "--config.train.steps_per_epoch=2", *extra]
+    return subprocess.Popen(args, env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
 def _cache_entries(cache):
     return sorted(os.listdir(cache)) if os.path.isdir(cache) else []
 
@@ -109,24 +119,37 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
             assert cell[split]["tof_visual"]["model"][metric] == pytest.approx(value, rel=1e-5), (split, metric)
     assert (group / "results.md").exists() and not (group / "A" / "seed_0" / "cell.lock").exists()
 
-    # A worker killed mid-cell leaves a checkpoint and a lock nobody touches any more: a rerun
-    # takes the stale lock over and finishes the cell from its checkpoint; a live lock is left alone.
+    # A worker SIGKILLed mid-cell (a real kill: its heartbeat thread dies with it) leaves a
+    # checkpoint and a lock nobody touches any more. Within stale_lock_seconds the lock counts as
+    # live and the cell is left alone; after it, a rerun takes the lock over and finishes the
+    # cell from its own checkpoint, with the undisturbed run's losses.
     lost = tmp_path / "lost_worker"
-    one = ("--config.rows=A", "--config.seeds=0")
-    assert _sweep(lost, tiny_dataset, cache, *one, "--config.train.num_train_steps=1").returncode == 0
+    one = ("--config.rows=A", "--config.seeds=0", "--config.train.num_train_steps=4",
+           "--config.train.checkpoint_every_steps=1", "--config.heartbeat_seconds=1")
     cell = lost / "A" / "seed_0"
-    (cell / "cell.json").unlink()  # killed before it finished: step 1 of 2 saved, no cell.json
-    (cell / "cell.lock").write_text('{"owner": "a live worker"}')
-    live = _sweep(lost, tiny_dataset, cache, *one)
-    assert live.returncode == 0 and "in the hands of another worker (a live worker), skipped" in live.stdout
+    victim = _start_sweep(lost, tiny_dataset, cache, *one)
+    deadline = time.time() + 900
+    while not (cell / "checkpoints" / "1").is_dir() and victim.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    victim.kill()
+    victim.wait()
+    killed_at = time.time()
+    assert (cell / "cell.lock").exists() and not (cell / "cell.json").exists()
+    logged = [json.loads(line)["step"] for line in (cell / "train.jsonl").read_text().splitlines() if line.strip()]
+    live = _sweep(lost, tiny_dataset, cache, *one, "--config.stale_lock_seconds=600")
+    assert live.returncode == 0 and "in the hands of another worker" in live.stdout, live.stdout[-2000:]
     assert not (cell / "cell.json").exists()
-    old = time.time() - 3600
-    os.utime(cell / "cell.lock", (old, old))  # its owner stopped beating an hour ago
-    rerun = _sweep(lost, tiny_dataset, cache, *one)
+    time.sleep(max(0.0, killed_at + 4 - time.time()))
+    rerun = _sweep(lost, tiny_dataset, cache, *one, "--config.stale_lock_seconds=3")
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     assert "trained" in rerun.stdout and (cell / "cell.json").exists() and not (cell / "cell.lock").exists()
-    steps = [json.loads(line)["step"] for line in (cell / "train.jsonl").read_text().splitlines()]
-    assert steps == [1, 2]  # step 1 from before, step 2 resumed from its checkpoint
+    rows = [json.loads(line) for line in (cell / "train.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4], (logged, rows)  # each step once
+    # Resumed, not redone: step 1 is the killed worker's row (kept up to the checkpoint resumed
+    # from), the last one the rerun's.
+    assert rows[0]["time"] < killed_at < rows[-1]["time"], (killed_at, rows)
+    undisturbed = [json.loads(line) for line in (workdir / "A" / "seed_0" / "train.jsonl").read_text().splitlines()]
+    assert [r["loss"] for r in rows[:2]] == [r["loss"] for r in undisturbed]  # bit for bit
 
 
 def test_sweep_config_errors_are_one_line(tmp_path, capsys):

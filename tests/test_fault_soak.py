@@ -1,0 +1,44 @@
+"""CI's short version of the fault-injection soak (experiments/fault_soak.py, figures in
+docs/RELIABILITY.md): real processes killed at random moments, then compared with an undisturbed
+run. `train`: one SIGKILL and one SIGTERM of `tofjax train`, each restarted: the final state and
+losses are the undisturbed run's, bit for bit. `sweep`: 3 workers on one sweep, one SIGKILLed
+and replaced: every cell finished once, no lock left, tables bit for bit."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SOAK = os.path.join(REPO, "experiments", "fault_soak.py")
+
+
+def _soak(what: str, out) -> dict:
+    proc = subprocess.run([sys.executable, SOAK, what, "--short", "--seed", "1", "--out", str(out)],
+                          cwd=REPO, capture_output=True, text=True, timeout=2400)
+    assert os.path.exists(out / "fault_soak.json"), proc.stderr[-3000:]
+    with open(out / "fault_soak.json") as f:
+        result = json.load(f)
+    assert proc.returncode == 0, (proc.stdout[-2000:], json.dumps(result)[:3000])
+    return result
+
+
+@pytest.mark.slow
+def test_training_killed_and_restarted_ends_bit_for_bit(tmp_path):
+    result = _soak("train", tmp_path)["train"]
+    assert [s["signal"] for s in result["series"]] == ["SIGKILL", "SIGTERM"]
+    for series in result["series"]:
+        assert len(series["kills"]) == 1 and series["ok"], series
+        assert any(len(run["exit_statuses"]) > 1 for run in series["runs"])  # really interrupted
+
+
+@pytest.mark.slow
+def test_sweep_workers_killed_and_replaced_lose_and_double_nothing(tmp_path):
+    result = _soak("sweep", tmp_path)["sweep"]
+    assert len(result["kills"]) == 1 and -9 in result["exit_statuses"], result
+    assert result["ok"] and not result["locks_left"], result
+    assert set(result["finished_lines"].values()) == {1} and len(result["finished_lines"]) == 3
