@@ -23,8 +23,8 @@ one-process run's.
 `pair`: one worker of two processes (jax.distributed on 127.0.0.1, --peer_timeout 10) trains a
 cell; one of its processes (alternately the peer and the coordinator) is SIGKILLed at a random
 moment. The other must end within the documented bound (docs/SCALING.md: --peer_timeout, or
-gloo's 30 s inside a collective), and a rerun of both processes must finish the cell with the
-one-process cell's scores (to 1e-5: two processes sum in another order).
+gloo's 30 s inside a collective), and a rerun of both processes must finish the cell (both exit
+0) with the scores of an undisturbed two-process cell, bit for bit.
 
 Each kill is classified by what the files show at that moment: `startup` (no cell or log yet),
 `compile` (claimed or started, no step logged since), `step`, `checkpoint write` (an orbax
@@ -94,7 +94,7 @@ def phase_of(workdir: str, since: float, total_steps: int, evaluating_counts: bo
     """What a run folder shows: see the module docstring."""
     if not os.path.isdir(workdir):
         return "startup"
-    if glob.glob(os.path.join(workdir, "checkpoints", "*.orbax-checkpoint-tmp*")):
+    if _writing(workdir, since):
         return "checkpoint write"
     log = os.path.join(workdir, "train.jsonl")
     steps = [s for s, _ in read_losses(workdir)]
@@ -103,6 +103,18 @@ def phase_of(workdir: str, since: float, total_steps: int, evaluating_counts: bo
     if not os.path.exists(log) or os.path.getmtime(log) < since:
         return "compile"
     return "step"
+
+
+def _writing(workdir: str, since: float) -> bool:
+    """An orbax temporary folder begun after `since` (a killed save's leftover, which the
+    restart removes, is not a write in progress)."""
+    for path in glob.glob(os.path.join(workdir, "checkpoints", "*.orbax-checkpoint-tmp*")):
+        try:
+            if os.path.getmtime(path) >= since:
+                return True
+        except FileNotFoundError:
+            pass
+    return False
 
 
 def final_state(workdir: str) -> tuple[int, dict]:
@@ -192,7 +204,7 @@ def _kill_train(proc, wd, started, steps, signum, rng, length, targeted) -> str 
     deadline = started + rng.uniform(0.05, 0.95) * length
     while proc.poll() is None:
         if targeted:
-            if glob.glob(os.path.join(wd, "checkpoints", "*.orbax-checkpoint-tmp*")):
+            if _writing(wd, started):
                 time.sleep(rng.uniform(0.0, 0.05))
                 return _signal(proc, signum, wd, started, steps)
             if time.time() > started + 3 * length:
@@ -273,7 +285,7 @@ def soak_sweep(out: str, cache: str, kills: int, rng: random.Random, steps: int,
         start()
     record = []
     while len(record) < kills:
-        time.sleep(rng.uniform(0.1, 0.5) * length)
+        time.sleep(rng.uniform(0.02, 0.15) * length)
         live = [w for w in started if w[0].poll() is None]
         if not live:
             break
@@ -357,8 +369,10 @@ def soak_pair(out: str, cache: str, kills: int, rng: random.Random, steps: int) 
     shutil.rmtree(ref, ignore_errors=True)
     one = [("A", 0)]
     t0 = time.perf_counter()
-    subprocess.run(sweep_command(ref, root, steps, cells=one), env=env(cache), cwd=REPO, check=True, capture_output=True)
+    statuses = [p.wait(timeout=1800) for p in _start_pair(ref, root, steps, one, cache)]  # undisturbed
     length = time.perf_counter() - t0
+    if statuses != [0, 0]:
+        raise RuntimeError(f"{ref}: the undisturbed two-process cell ended {statuses}")
     report = {"peer_timeout_s": PEER_TIMEOUT, "bound_s": max(PEER_TIMEOUT, GLOO_TIMEOUT), "kills": []}
     for k in range(kills):
         wd = os.path.join(out, f"pair_{k}")
@@ -411,14 +425,17 @@ def _flags_with_devices(n: int) -> str:
 
 
 def _cell_close(cell: str, ref: str) -> bool:
+    """The cell's scores equal the undisturbed two-process cell's, exactly (the same layout sums
+    in the same order; against a one-process cell they differ in the 5th digit after 8 steps,
+    and the inverse metrics of a barely trained model by far more)."""
     try:
         with open(os.path.join(cell, "cell.json")) as f:
-            got = json.load(f)["results"]["tof_visual"]["model"]
+            got = json.load(f)["results"]
         with open(os.path.join(ref, "cell.json")) as f:
-            want = json.load(f)["results"]["tof_visual"]["model"]
+            want = json.load(f)["results"]
     except (OSError, KeyError, ValueError):
         return False
-    return all(abs(got[m] - v) <= 1e-5 * max(abs(v), 1e-12) for m, v in want.items())
+    return got == want
 
 
 # -- the report --

@@ -372,3 +372,13 @@ def test_more_unreadable_files_than_allowed_is_one_line_with_a_checkpoint(tiny_d
         _train_real(tmp_path / "run2", root, 6, **{"data.max_unreadable": 1})
     msg = str(err.value)
     assert "\n" not in msg and msg.startswith("2 unreadable training files, more than config.data.max_unreadable=1"), msg
+
+
+def test_work_finished_says_so_once(monkeypatch):
+    """A process whose work is done tells the others' watchdogs (the heartbeat key becomes
+    preemption.DONE), once; in one process there is nothing to tell."""
+    calls = []
+    monkeypatch.setattr(preemption, "_FINISHED", [lambda: calls.append(1)])
+    preemption.work_finished()
+    preemption.work_finished()
+    assert calls == [1] and preemption._FINISHED == []

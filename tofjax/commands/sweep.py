@@ -52,4 +52,7 @@ def main(argv: list[str]) -> int:
     command = shlex.join(["tofjax", "sweep", *argv])
     sweep.run_sweep(fv.config, fv.workdir, progress=fv.progress, command=command,
                     prepare_data=None if fv.collect else sweep.write_missing_data, collect_only=fv.collect)
+    from tofjax.training import preemption
+
+    preemption.work_finished()  # process 0 may write the tables for a while yet: not a lost peer
     return 0

@@ -45,5 +45,6 @@ def main(argv: list[str]) -> int:
     config = fv.config
     train.train_and_evaluate(config, fv.workdir, progress=fv.progress,
                              allow_config_change=fv.allow_config_change, make_evaluator=evaluate.Evaluator)
+    preemption.work_finished()
     print(f"tofjax train: done; checkpoints in {fv.workdir}/checkpoints, logs in {fv.workdir}/train.jsonl")
     return 0

@@ -196,6 +196,16 @@ def start_peer_watchdog(peer_timeout_s: float, prog: str = "tofjax") -> threadin
     stop = threading.Event()
     atexit.register(stop.set)  # after jax's own atexit handler in registration, so it runs before
 
+    def finished() -> None:
+        # A process whose work is done stops beating; without this the others, still writing
+        # their last files, would take its silence for a loss (the fault soak's two-process
+        # sweeps ended 76 / 134 this way when process 0 wrote its tables for > limit seconds).
+        stop.set()
+        with contextlib.suppress(Exception):
+            client.key_value_set(f"tofjax/heartbeat/{me}", DONE, allow_overwrite=True)
+
+    _FINISHED.append(finished)
+
     def watch():
         beat, seen = 0, {p: (None, time.monotonic()) for p in range(n) if p != me}
         while not stop.wait(1.0):
@@ -213,6 +223,8 @@ def start_peer_watchdog(peer_timeout_s: float, prog: str = "tofjax") -> threadin
                     current = client.key_value_try_get(f"tofjax/heartbeat/{p}")
                 except Exception:  # not written yet
                     current = value
+                if current == DONE:
+                    continue  # finished its work: silence from now on is no loss
                 if current != value:
                     seen[p] = (current, now)
                 elif now - since > limit and not stop.is_set():
@@ -221,6 +233,18 @@ def start_peer_watchdog(peer_timeout_s: float, prog: str = "tofjax") -> threadin
     thread = threading.Thread(target=watch, name="tofjax-peer-watchdog", daemon=True)
     thread.start()
     return thread
+
+
+DONE = "done"
+_FINISHED: list = []
+
+
+def work_finished() -> None:
+    """Tell the other processes' watchdogs that this one ended its work normally (`tofjax train`
+    and `tofjax sweep` call it before returning 0): its heartbeat stops without counting as lost.
+    A process that fails or is killed never says so, and is reported as before."""
+    while _FINISHED:
+        _FINISHED.pop()()
 
 
 def _lost(prog: str, what: str) -> None:
