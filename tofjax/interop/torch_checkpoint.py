@@ -43,7 +43,7 @@ def _bfloat16():
 _STORAGE_DTYPES = {
     "DoubleStorage": np.float64, "FloatStorage": np.float32, "HalfStorage": np.float16,
     "LongStorage": np.int64, "IntStorage": np.int32, "ShortStorage": np.int16, "CharStorage": np.int8,
-    "ByteStorage": np.uint8, "BoolStorage": np.bool_, "BFloat16Storage": _bfloat16,
+    "ByteStorage": np.uint8, "BoolStorage": np.bool_, "BFloat16Storage": "bfloat16",
     "ComplexDoubleStorage": np.complex128, "ComplexFloatStorage": np.complex64,
 }
 
@@ -53,7 +53,7 @@ class _StorageType:
 
     def __init__(self, name: str):
         dtype = _STORAGE_DTYPES[name]
-        self.dtype = np.dtype(dtype() if callable(dtype) and not isinstance(dtype, type) else dtype)
+        self.dtype = _bfloat16() if dtype == "bfloat16" else np.dtype(dtype)
 
 
 def _rebuild_tensor(storage, storage_offset, size, stride, *_ignored):
