@@ -10,7 +10,8 @@ undisturbed run. The figures go to docs/RELIABILITY.md; `--short` is what CI run
 `train`: one `tofjax train` run (the real model, 48x64, synthetic data) killed K times with
 SIGKILL, and separately K times with SIGTERM, at random moments (half of them uniform over the
 run's expected length, half just after a checkpoint write has begun), restarted after each kill
-with the same command. Its final parameters, optimiser state, BatchNorm statistics, step and
+with the same command (a signal that lands after the work is done, so that the run exits 0,
+is listed apart and tried again earlier in a fresh run). Its final parameters, optimiser state, BatchNorm statistics, step and
 logged losses must equal an uninterrupted run's, bit for bit.
 
 `sweep`: the test sweep (rows A, B x seeds 0, 1; --short: row A x seeds 0, 1, 2) run by 3 `tofjax sweep` workers on one
@@ -176,15 +177,20 @@ def soak_train(out: str, cache: str, kills: int, rng: random.Random, steps: int,
                 started = time.time()
                 proc = subprocess.Popen(train_command(wd, root, steps), env=env(cache), cwd=REPO,
                                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                kill = None
                 if len(series["kills"]) < kills:
                     targeted = len(series["kills"]) % 2 == 1
                     phase = _kill_train(proc, wd, started, steps, getattr(signal, signame), rng, length, targeted)
                     if phase is not None:
-                        series["kills"].append({"phase": phase, "targeted": targeted,
-                                                "after_s": round(time.time() - started, 2)})
+                        kill = {"phase": phase, "targeted": targeted, "after_s": round(time.time() - started, 2)}
+                        series["kills"].append(kill)
                 _, err = proc.communicate(timeout=900)
                 run["exit_statuses"].append(proc.returncode)
                 if proc.returncode == 0:
+                    if kill is not None:  # it landed after the work was done (exit 0): no interruption
+                        series["kills"].remove(kill)
+                        series.setdefault("landed_after_the_work", []).append(kill)
+                        length = min(length, 0.8 * (time.time() - started))  # aim within a run's length
                     break
                 if proc.returncode not in (-signal.SIGKILL, -signal.SIGTERM, 75):
                     raise RuntimeError(f"{wd}: tofjax train exited {proc.returncode}: {err[-2000:]}")

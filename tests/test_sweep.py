@@ -125,7 +125,8 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
     # cell from its own checkpoint, with the undisturbed run's losses.
     lost = tmp_path / "lost_worker"
     one = ("--config.rows=A", "--config.seeds=0", "--config.train.num_train_steps=4",
-           "--config.train.checkpoint_every_steps=1", "--config.heartbeat_seconds=1")
+           "--config.train.checkpoint_every_steps=1", "--config.train.log_every_steps=1",
+           "--config.heartbeat_seconds=1")
     cell = lost / "A" / "seed_0"
     victim = _start_sweep(lost, tiny_dataset, cache, *one)
     deadline = time.time() + 900
@@ -148,8 +149,11 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
     # Resumed, not redone: step 1 is the killed worker's row (kept up to the checkpoint resumed
     # from), the last one the rerun's.
     assert rows[0]["time"] < killed_at < rows[-1]["time"], (killed_at, rows)
+    # The undisturbed 2-step cell logged its last step only (the sweep's log_every_steps is 25);
+    # the learning rate follows steps_per_epoch, not num_train_steps, so step 2 is the same step.
     undisturbed = [json.loads(line) for line in (workdir / "A" / "seed_0" / "train.jsonl").read_text().splitlines()]
-    assert [r["loss"] for r in rows[:2]] == [r["loss"] for r in undisturbed]  # bit for bit
+    assert [r["step"] for r in undisturbed] == [2]
+    assert rows[1]["loss"] == undisturbed[0]["loss"], (rows[1], undisturbed)  # bit for bit
 
 
 def test_sweep_config_errors_are_one_line(tmp_path, capsys):

@@ -46,7 +46,7 @@ STUDY_DEFAULTS = dict(
     drift_translation_per_m=0.01,   # odometry random walk: 1 cm / sqrt(m) per axis ...
     drift_rotation_deg_per_m=0.05,  # ... and 0.05 deg / sqrt(m): LIO-like drift
     occlusion_filter=GT_DEFAULTS["occlusion_filter"],
-    windows=(1, 3, 5), tau0=0.10, alpha=0.10, max_depth=40.0,
+    windows=(1, 3, 5), tau0=0.10, alpha=0.10, max_depth=GT_DEFAULTS["max_depth"],
 )
 
 
