@@ -35,6 +35,24 @@ def test_evaluator_matches_direct_metrics_and_writes_report(tmp_path):
     assert len(paths["panels"]) == 2
     assert "| nearest | 5 |" in open(paths["markdown"]).read()
 
+    # Per-record scores, in the split's order (the short last batch's padding left out); a
+    # record without valid GT scores None and leaves the means.
+    records[2]["gt"][:] = 0.0
+    kept, _ = ev.run(variables, split="test", protocol="tof", methods=("model", "idw"), progress=False,
+                     keep_samples=True)
+    batch = {k: np.stack([r[k] for r in records]) for k in records[0]}
+    direct = metrics.per_sample_metrics(model.apply(variables, batch)["pred"], batch["gt"], cfg.model.max_depth)
+    assert kept["model"]["num_samples"] == 4
+    for name in ("rmse", "rel"):
+        per = kept["model"]["per_sample"][name]
+        assert len(per) == 5 and per[2] is None
+        np.testing.assert_allclose([v for i, v in enumerate(per) if i != 2],
+                                   np.delete(np.asarray(direct[name]), 2), rtol=1e-5)
+        np.testing.assert_allclose(np.mean([v for v in per if v is not None]), kept["model"]["metrics"][name],
+                                   rtol=1e-6)
+    assert len(kept["idw"]["per_sample"]["rmse"]) == 5
+    assert "per_sample" not in results["model"]  # only when asked
+
 
 def test_pad_batch_marks_padding():
     batch = {"x": np.arange(3)}

@@ -20,7 +20,7 @@ PACKAGE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 LAYERS = [
     ("tofjax.errors",),
     # building blocks without a model or a dataset
-    ("tofjax.cpu_flags", "tofjax.logging_utils", "tofjax.parallel", "tofjax.ops"),
+    ("tofjax.cpu_flags", "tofjax.logging_utils", "tofjax.parallel", "tofjax.ops", "tofjax.seeding"),
     # the network; the reconstruction-based ground truth (geometry on point clouds and poses)
     ("tofjax.models", "tofjax.groundtruth"),
     # the data: datasets, loaders, ToF / SLAM simulation, synthetic scenes and their GT
@@ -57,7 +57,7 @@ DOCSTRING_PACKAGES = ("tofjax.training", "tofjax.evaluation", "tofjax.studies")
 # The root holds what every floor uses, the inference path and the command line; the rest of the
 # run lives in its package (models, data, training, evaluation, studies, ...).
 ROOT_MODULES = {"tofjax", "tofjax.__main__", "tofjax.cli", "tofjax.cpu_flags", "tofjax.errors",
-                "tofjax.inference", "tofjax.logging_utils", "tofjax.parallel"}
+                "tofjax.inference", "tofjax.logging_utils", "tofjax.parallel", "tofjax.seeding"}
 
 
 def top(module: str) -> str:

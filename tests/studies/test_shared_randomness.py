@@ -77,3 +77,47 @@ def test_rows_draw_the_same_per_step_keys():
     steps = [jax.random.fold_in(keys["A"][1], s) for s in range(3)]
     assert len({tuple(np.asarray(k).tolist()) for k in steps}) == 3  # a new key every step
     assert not np.array_equal(np.asarray(train.seed_keys(4)[1]), np.asarray(keys["A"][1]))
+
+
+@pytest.mark.parametrize("vary", ["init", "data_order", "augmentation", "step_keys"])
+def test_a_budget_sweep_moves_one_source_and_holds_the_others(vary):
+    """--config.vary=<source>: the seed is that source's, every other source is fixed_seed's, in
+    both rows alike (tofjax.studies.variance)."""
+    from tofjax.seeding import source_seeds
+
+    config = _sweep_config()
+    config.vary, config.fixed_seed = vary, 0
+    for row in ROWS:
+        seeds = source_seeds(cell_config(config, row, 3))
+        assert seeds == {s: (3 if s == vary else 0) for s in seeds}
+    config.vary = "none"  # replicates of one run: every source fixed
+    assert set(source_seeds(cell_config(config, "F", 3)).values()) == {0}
+    config.vary = "all"  # the default: the seed moves everything
+    assert set(source_seeds(cell_config(config, "F", 3)).values()) == {3}
+
+
+def test_a_budget_sweep_config_errors_are_one_line():
+    from tofjax.errors import ConfigError
+    from tofjax.studies.sweep import check_seed_design
+
+    config = _sweep_config()
+    config.vary = "dropout"
+    with pytest.raises(ConfigError, match="config.vary='dropout': use all, none, or one of init, data_order"):
+        check_seed_design(config)
+    config.vary, config.seeds_in_parallel = "init", 2
+    with pytest.raises(ConfigError, match="seeds side by side share"):
+        check_seed_design(config)
+
+
+def test_a_source_held_fixed_gives_the_same_batches(tiny_dataset):
+    """vary=init: two replicates see the same augmented batches; vary=data_order: not."""
+    config = _sweep_config(tiny_dataset)
+    config.vary = "init"
+    a, b = (iter(make_train_loader(cell_config(config, "A", s))) for s in (1, 2))
+    for step in range(4):
+        x, y = next(a), next(b)
+        for key in x:
+            np.testing.assert_array_equal(x[key], y[key], err_msg=f"step {step}: {key}")
+    config.vary = "data_order"
+    a, b = (iter(make_train_loader(cell_config(config, "A", s))) for s in (1, 2))
+    assert not all(all(np.array_equal(x[k], y[k]) for k in x) for x, y in ((next(a), next(b)) for _ in range(3)))

@@ -16,6 +16,10 @@ def get_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.name = "laser_tof"
     c.seed = 0  # model init and per-step dropout keys derive from this; no global RNG state
+    # Each source of randomness may take its own seed (-1: config.seed), so that a study can vary
+    # one at a time (tofjax.studies.variance): the initial draws, the shuffling of the training
+    # set, the augmentation and point-subsampling draws, and the per-step keys (drop-path).
+    c.seed_sources = ml_collections.ConfigDict(dict(init=-1, data_order=-1, augmentation=-1, step_keys=-1))
 
     # Data: a dataset directory in the layout written by `tofjax make-data` (see CONTRACTS.md).
     c.data = d = ml_collections.ConfigDict()

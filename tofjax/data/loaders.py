@@ -11,6 +11,7 @@ from typing import Callable
 import ml_collections
 
 from tofjax import parallel
+from tofjax.seeding import source_seeds
 from tofjax.errors import ConfigError
 
 # protocol -> (loader input_mode, visual_keep_fraction)
@@ -43,7 +44,8 @@ def make_train_loader(config: ml_collections.ConfigDict, *, loader_fn: Callable 
                       start_batch: int = 0):
     """The training loader of `config`, for a single run and for seeds side by side alike.
 
-    Shuffled, augmented (config.data.augment) and subsampled with config.seed, endless, full
+    Shuffled with the data-order seed, augmented (config.data.augment) and subsampled with the
+    augmentation seed (both config.seed unless config.seed_sources says otherwise), endless, full
     batches only; each process loads its share of every global batch of config.batch_size
     (parallel.local_batch_size). start_batch skips that many global batches (resuming a run
     written by another number of processes). loader_fn defaults to the data package's
@@ -54,8 +56,11 @@ def make_train_loader(config: ml_collections.ConfigDict, *, loader_fn: Callable 
     extra = {"start_batch": start_batch} if start_batch else {}  # stand-in loaders need not know it
     if d.get("max_unreadable", 0) > 0:
         extra["max_unreadable"] = int(d.max_unreadable)
+    seeds = source_seeds(config)
+    if seeds["data_order"] != seeds["augmentation"]:  # stand-in loaders need not know it either
+        extra["order_seed"] = seeds["data_order"]
     return loader_fn(d.root, d.train_split, batch_size=parallel.local_batch_size(config.batch_size),
-                     num_points=d.num_points, seed=config.seed, train=True, input_mode=d.input_mode,
+                     num_points=d.num_points, seed=seeds["augmentation"], train=True, input_mode=d.input_mode,
                      visual_keep_fraction=d.visual_keep_fraction, num_epochs=None,
                      worker_count=d.worker_count, drop_remainder=True, augment=d.augment.to_dict(),
                      **data_source_kwargs(config), **extra)

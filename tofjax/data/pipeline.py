@@ -164,8 +164,11 @@ class ProcessRecord:
     def __init__(self, source, *, num_points: int, seed: int, train: bool, visual_keep_fraction: float,
                  augment_cfg: AugmentConfig | None, local_batch: int = 1, process_index: int = 0,
                  max_depth: float, process_count: int = 1, num_real: int | None = None,
-                 max_unreadable: int = 0):
+                 max_unreadable: int = 0, order_seed: int | None = None):
         self.source, self.num_points, self.seed, self.train = source, num_points, int(seed), train
+        # The shuffling may take its own seed (config.seed_sources.data_order); the draws of the
+        # augmentation and point subsampling take `seed`.
+        self.order_seed = self.seed if order_seed is None else int(order_seed)
         if not 0.0 <= float(visual_keep_fraction) <= 1.0:
             raise DataError(f"visual_keep_fraction: must be in [0, 1], got {visual_keep_fraction}")
         self.visual_keep_fraction = float(visual_keep_fraction)
@@ -194,7 +197,7 @@ class ProcessRecord:
         if self.train:
             cached = self._perm   # one read: reader threads may replace it concurrently
             if cached[0] != epoch:
-                cached = (epoch, np.random.default_rng([self.seed, epoch, 11]).permutation(self.n))
+                cached = (epoch, np.random.default_rng([self.order_seed, epoch, 11]).permutation(self.n))
                 self._perm = cached
             pos = int(cached[1][pos])
         return int(pos), epoch
@@ -257,7 +260,7 @@ def make_dataset(source, *, batch_size: int, max_depth: float, num_points: int =
                  drop_remainder: bool | None = None, shard_index: int | None = None,
                  shard_count: int | None = None, augment_cfg: AugmentConfig | None = None,
                  read_threads: int = 2, start_batch: int = 0,
-                 max_unreadable: int = 0) -> grain.IterDataset:
+                 max_unreadable: int = 0, order_seed: int | None = None) -> grain.IterDataset:
     """grain IterDataset of this process's batches from any source with __len__ and load(i).
 
     batch_size is the per-process batch L (the global batch is L x shard_count); shard_index /
@@ -266,7 +269,8 @@ def make_dataset(source, *, batch_size: int, max_depth: float, num_points: int =
     batches (resuming a run written by another number of processes). Sparse input and GT are
     clipped to max_depth metres. max_unreadable > 0: see ProcessRecord.load (the batches then
     carry "unreadable" (B, max_unreadable + 1) int64: the records each sample passed over, -1
-    padded).
+    padded). order_seed: the shuffling's seed (default `seed`, which the augmentation and point
+    subsampling draws take).
     """
     if len(source) == 0:
         raise DataError("dataset: the split has no records")
@@ -289,7 +293,7 @@ def make_dataset(source, *, batch_size: int, max_depth: float, num_points: int =
     fn = ProcessRecord(source, num_points=num_points, seed=seed, train=train,
                        visual_keep_fraction=visual_keep_fraction, augment_cfg=augment_cfg,
                        local_batch=batch_size, process_index=index, process_count=count, num_real=num_real,
-                       max_depth=max_depth, max_unreadable=max_unreadable)
+                       max_depth=max_depth, max_unreadable=max_unreadable, order_seed=order_seed)
     ds = ds.map_with_index(fn)
     if start_batch:
         ds = ds[int(start_batch) * batch_size:]

@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from tofjax import inference, parallel
 from tofjax.data import loaders
-from tofjax.errors import ConfigError, DataError
+from tofjax.errors import ConfigError, DataError, UsageError
 from tofjax.evaluation import baselines, metrics
 from tofjax.logging_utils import compiling
 
@@ -43,6 +43,9 @@ class Evaluator:
 
     run() -> (results, panels): results[method] = MetricAccumulator.result(); panels = the first
     `num_panels` samples as numpy {"rgb", "sparse_depth", "gt", "pred/<method>"} arrays.
+    keep_samples (one process only): results[method]["per_sample"] = {metric: [value per record
+    of the split, in its order]}, None for a record without valid GT, for analyses over frames
+    and scenes (tofjax.studies.variance).
     """
 
     def __init__(self, config: ml_collections.ConfigDict, model=None, mesh=None,
@@ -64,7 +67,7 @@ class Evaluator:
 
     def run(self, variables: dict | None = None, *, split: str, protocol: str,
             methods: Sequence[str] = ("model",), max_batches: int = -1, num_panels: int = 0,
-            progress: bool = True, loader=None) -> tuple[dict, dict]:
+            progress: bool = True, loader=None, keep_samples: bool = False) -> tuple[dict, dict]:
         for m in methods:
             if m != "model" and m not in baselines.BASELINES:
                 raise ConfigError(f"unknown method {m!r}; known: model, {', '.join(baselines.BASELINES)}")
@@ -72,7 +75,10 @@ class Evaluator:
             raise ValueError("method 'model' needs a model and its variables")
         loader = loader if loader is not None else loaders.make_eval_loader(self.config, split, protocol, self.loader_fn,
                                                                     source_overrides=self.source_overrides)
+        if keep_samples and jax.process_count() > 1:
+            raise UsageError("Evaluator.run(keep_samples=True): per-record scores need a one-process evaluation")
         accs = {m: metrics.MetricAccumulator(self.max_depth) for m in methods}
+        kept: dict = {m: {name: [] for name in metrics.METRIC_NAMES} for m in methods} if keep_samples else {}
         panels: dict[str, list] = {}
         # Several processes: each loads and scores its own part of every global batch (the
         # loader pads the last one so that all run as many batches); the sums meet at the end.
@@ -104,10 +110,17 @@ class Evaluator:
                     preds[m] = baselines.run_baseline(m, padded["sparse_depth"])
                     per, sums, counts = self._score(preds[m], padded["gt"])
                 accs[m].add(per, sums, counts)
+                if keep_samples:  # the batch's real samples (padding comes after them)
+                    valid = np.asarray(per["valid"])[:len(batch["gt"])] > 0
+                    for name in metrics.METRIC_NAMES:
+                        values = np.asarray(per[name], np.float64)[:len(batch["gt"])]
+                        kept[m][name] += [float(v) if ok else None for v, ok in zip(values, valid)]
             _collect_panels(panels, batch, preds, num_panels)
         for acc in accs.values():
             acc.merge_across_processes()
         results = {m: acc.result() for m, acc in accs.items()}
+        for m, per_record in kept.items():
+            results[m]["per_sample"] = per_record
         return results, {k: np.stack(v) for k, v in panels.items()}
 
 
@@ -126,14 +139,14 @@ def evaluate_workdir(workdir: str, *, split: str = "test", protocols: Sequence[s
                      checkpoint: str | int | None = None, data_root: str | None = None,
                      methods: Sequence[str] = ("model",) + baselines.BASELINES, max_batches: int = -1,
                      num_panels: int = 4, out_dir: str | None = None, progress: bool = True,
-                     fit: str | None = None, skip_missing: bool = False) -> dict:
+                     fit: str | None = None, skip_missing: bool = False, keep_samples: bool = False) -> dict:
     """Evaluate a checkpoint of `workdir` under each protocol; write one report folder per protocol.
 
     Returns {protocol: {"results": ..., "paths": ...}}, and {protocol: {"skipped": reason}} for a
     protocol whose inputs the split lacks when skip_missing (else that is a DataError, raised
     before anything is evaluated). Reports go to out_dir (default
     WORKDIR/eval/step_<k>)/<split>_<protocol>/. fit: None evaluates only records of the config's
-    size; "none" / "crop" / "pad" any size (`any_size_source`).
+    size; "none" / "crop" / "pad" any size (`any_size_source`). keep_samples: see Evaluator.
     """
     from tofjax.evaluation import report
 
@@ -158,7 +171,8 @@ def evaluate_workdir(workdir: str, *, split: str = "test", protocols: Sequence[s
         if protocol in summary:
             continue
         results, panels = evaluator.run(variables, split=split, protocol=protocol, methods=methods,
-                                        max_batches=max_batches, num_panels=num_panels, progress=progress)
+                                        max_batches=max_batches, num_panels=num_panels, progress=progress,
+                                        keep_samples=keep_samples)
         if not parallel.is_primary():  # the report is process 0's
             summary[protocol] = {"results": results, "paths": {}}
             continue

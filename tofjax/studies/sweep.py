@@ -28,6 +28,7 @@ from typing import Callable
 import ml_collections
 
 from tofjax.errors import ConfigError, UsageError
+from tofjax.seeding import SEED_SOURCES
 from tofjax.studies import paper, tables
 from tofjax.studies.tables import write_json as _write_json
 
@@ -100,6 +101,11 @@ def cell_config(config, row: str, seed: int) -> ml_collections.ConfigDict:
         c.model[key] = value
     c.name = f"{config.name}_{row}_seed{seed}"
     c.seed = int(seed)
+    vary = config.get("vary", "all")
+    if vary != "all":  # the seed moves one source of randomness (or none); the others stay fixed
+        fixed = int(config.get("fixed_seed", 0))
+        for source in SEED_SOURCES:
+            c.seed_sources[source] = int(seed) if source == vary else fixed
     return c
 
 
@@ -190,16 +196,21 @@ def _add_train_time(workdir: str, seconds: float, how: str, group: list | None =
                        "provenance": list(old.get("provenance", [])) + [{**provenance(hosts), "seconds": float(seconds)}]})
 
 
-def evaluate_cell(workdir: str, config, protocols, sweep_config, split: str | None = None) -> dict:
-    """Scores of the cell's final checkpoint on `split` (default sweep_config.eval_split):
-    {protocol: {method: {metric: value}}} (internal units: metres, REL as a fraction)."""
+def evaluate_cell(workdir: str, config, protocols, sweep_config, split: str | None = None,
+                  data_root: str | None = None, per_sample: dict | None = None) -> dict:
+    """Scores of the cell's final checkpoint on `split` (default sweep_config.eval_split) of
+    `data_root` (default the cell's dataset): {protocol: {method: {metric: value}}} (internal
+    units: metres, REL as a fraction). per_sample, a dict: filled with the model's score of every
+    record, {protocol: {metric: [value or None, ...]}} in the split's order."""
     from tofjax.evaluation import evaluate
 
     methods = ("model",) + tuple(parse_list(sweep_config.baselines, "baselines"))
     summary = evaluate.evaluate_workdir(workdir, split=split or sweep_config.eval_split, protocols=protocols,
-                                        checkpoint="latest", methods=methods,
+                                        checkpoint="latest", methods=methods, data_root=data_root or None,
                                         max_batches=sweep_config.eval_max_batches, num_panels=0,
-                                        progress=False)
+                                        progress=False, keep_samples=per_sample is not None)
+    if per_sample is not None:
+        per_sample.update({p: item["results"]["model"]["per_sample"] for p, item in summary.items()})
     return {p: {m: {k: float(v) for k, v in r["metrics"].items()} for m, r in item["results"].items()}
             for p, item in summary.items()}
 
@@ -241,15 +252,33 @@ def check_inputs(config, rows) -> None:
     from tofjax.data import loaders
     from tofjax.errors import DataError
 
+    check_seed_design(config)
     train_cfg = config.train
     if not os.path.isdir(train_cfg.data.root):
         raise DataError(f"config.train.data.root={train_cfg.data.root!r}: no such folder "
                         "(write one with `tofjax make-data`)")
+    eval_cfg = ml_collections.ConfigDict(train_cfg.to_dict())
+    if config.get("eval_data_root", ""):
+        if not os.path.isdir(config.eval_data_root):
+            raise DataError(f"config.eval_data_root={config.eval_data_root!r}: no such folder")
+        eval_cfg.data.root = config.eval_data_root
     needed = sorted({p for r in rows for p in protocols_of(config, r)})
     for p in needed:
-        reason = loaders.missing_inputs(train_cfg, config.eval_split, p)
+        reason = loaders.missing_inputs(eval_cfg, config.eval_split, p)
         if reason:
             raise DataError(f"protocol {p}: {reason}")
+
+
+def check_seed_design(config) -> None:
+    """config.vary names a source of tofjax.seeding (or "all" / "none"); one-line ConfigError."""
+    vary = config.get("vary", "all")
+    if vary not in ("all", "none", *SEED_SOURCES):
+        raise ConfigError(f"config.vary={vary!r}: use all, none, or one of {', '.join(SEED_SOURCES)}")
+    if vary != "all" and int(config.get("seeds_in_parallel", 1)) > 1:
+        raise ConfigError(f"config.vary={vary!r} with seeds_in_parallel > 1: seeds side by side share "
+                          "the first seed's data; train one seed at a time")
+    if vary != "all" and int(config.get("fixed_seed", 0)) < 0:
+        raise ConfigError(f"config.fixed_seed={config.fixed_seed}: a seed >= 0")
 
 
 def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[[str], None] | None = None,
@@ -598,11 +627,15 @@ def _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, pr
             # Validation first: whatever a study decides is decided on these; test is scored
             # once per cell and chooses nothing (the final checkpoint, no selection).
             t_val = time.perf_counter()
-            validation = (evaluate_cell(wd, cfg, validation_protocols(config), config, split=cfg.data.val_split)
+            keep = bool(config.get("per_sample_scores", False))
+            per_sample = {"validation": {}, "results": {}} if keep else {}
+            validation = (evaluate_cell(wd, cfg, validation_protocols(config), config, split=cfg.data.val_split,
+                                        per_sample=per_sample.get("validation"))
                           if loaders.num_split_samples(cfg, cfg.data.val_split) else {})  # a dataset without a val split
             validated = time.perf_counter() - t_val
             t_eval = time.perf_counter()
-            scores = evaluate_cell(wd, cfg, protocols, config)
+            scores = evaluate_cell(wd, cfg, protocols, config, data_root=config.get("eval_data_root", ""),
+                                   per_sample=per_sample.get("results"))
             evaluated = time.perf_counter() - t_eval
             step = parallel.from_primary(f"step {row} {s}", trained_step(wd))
             stop = next((why for why in parallel.gather_json("stop", preemption.requested()) if why), None)
@@ -618,6 +651,7 @@ def _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, pr
                            "group": timing.get("group"), "eval_seconds": evaluated,
                            "validation_split": cfg.data.val_split, "validation": validation,
                            "seconds": {"train": timing.get("seconds"), "validate": validated, "evaluate": evaluated},
+                           **({"per_sample": per_sample} if keep else {}),
                            "provenance": {"train": timing.get("provenance", []), "evaluate": provenance(held.hosts)}}
             _write_json(os.path.join(wd, CELL_FILE), cell_result)
             results[cell] = cell_result

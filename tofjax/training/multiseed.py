@@ -29,7 +29,8 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from tofjax import parallel
+from tofjax import parallel, seeding
+from tofjax.errors import ConfigError
 from tofjax.data.loaders import make_train_loader
 from tofjax.models import toformer
 from tofjax.training import checkpointing, train
@@ -107,6 +108,9 @@ def train_seeds_in_parallel(config: ml_collections.ConfigDict, seeds: Sequence[i
         raise ValueError(f"train_seeds_in_parallel: {len(seeds)} seeds for {len(seed_workdirs)} workdirs")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"train_seeds_in_parallel: seeds {seeds} repeat")
+    if seeding.uses_own_seeds(config):  # each seed's keys are those of its config.seed alone
+        raise ConfigError("config.seed_sources: seeds side by side take every source from the seed; "
+                          "leave config.seed_sources at -1 or train one seed at a time")
     group_config = seed_config(config, seeds[0])  # the loader (data order) is the first seed's
     train.validate_config(group_config)
     mesh = parallel.make_mesh()

@@ -27,7 +27,7 @@ import optax
 from flax.training import train_state
 from jax import flatten_util
 
-from tofjax import cpu_flags, parallel
+from tofjax import cpu_flags, parallel, seeding
 from tofjax.data.loaders import make_train_loader, num_train_samples
 from tofjax.errors import ConfigError, DataError, NonFiniteError
 from tofjax.logging_utils import compiling
@@ -104,13 +104,22 @@ def learning_rate_fn(config: ml_collections.ConfigDict, steps_per_epoch: int) ->
     return schedule
 
 
-def seed_keys(seed: int) -> tuple[jax.Array, jax.Array]:
-    """(init key, dropout base key) of a run with config.seed = seed: the run's only random keys
-    besides the data pipeline's (which takes the seed itself). Step s's dropout key is
-    fold_in(base, s). Nothing else of the config enters them, so the ablation rows of a sweep
-    share them at a seed (tests/studies/test_shared_randomness.py)."""
-    init_key, dropout_base = jax.random.split(jax.random.PRNGKey(int(seed)))
+def seed_keys(seed: int, step_seed: int | None = None) -> tuple[jax.Array, jax.Array]:
+    """(init key, dropout base key): split(PRNGKey(seed))[0] and split(PRNGKey(step_seed))[1]
+    (step_seed defaults to seed, the keys of config.seed). The run's only random keys besides
+    the data pipeline's (which takes seeds itself). Step s's dropout key is fold_in(base, s).
+    Nothing else of the config enters them, so the ablation rows of a sweep share them at a seed
+    (tests/studies/test_shared_randomness.py)."""
+    init_key = jax.random.split(jax.random.PRNGKey(int(seed)))[0]
+    step_seed = seed if step_seed is None else step_seed
+    dropout_base = jax.random.split(jax.random.PRNGKey(int(step_seed)))[1]
     return init_key, dropout_base
+
+
+def run_keys(config) -> tuple[jax.Array, jax.Array]:
+    """seed_keys of the config's init and step-key seeds (tofjax.seeding.source_seeds)."""
+    seeds = seeding.source_seeds(config)
+    return seed_keys(seeds["init"], seeds["step_keys"])
 
 
 def create_train_state(rng: jax.Array, config: ml_collections.ConfigDict, model,
@@ -298,7 +307,7 @@ def _train_and_evaluate(config, workdir: str, *, model, loader_fn, progress: boo
     mesh = parallel.make_mesh()
     model = model if model is not None else build_model(config)
     spe = resolve_steps_per_epoch(config)
-    init_key, dropout_base = seed_keys(config.seed)
+    init_key, dropout_base = run_keys(config)
     abstract = lambda: abstract_train_state(config, model, spe, mesh)  # noqa: E731
     p_train = CompiledAhead(make_train_step(model, config, spe, mesh), abstract, config, mesh)
     manager, state, start, data_it = restore_or_init(

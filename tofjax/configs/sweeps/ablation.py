@@ -28,6 +28,12 @@ def get_config():
     # K > 1: K seeds of a row train in one vmapped step (tofjax.training.multiseed). They then share the
     # first seed's data order, so the spread over seeds no longer includes the data order.
     c.seeds_in_parallel = 1
+    # What a seed moves (tofjax.seeding): "all" (the seed drives every source), one source
+    # ("init", "data_order", "augmentation", "step_keys") with every other at fixed_seed, or
+    # "none" (every source at fixed_seed: replicates of one run, the floor of the variance
+    # budget, tofjax.studies.variance).
+    c.vary = "all"
+    c.fixed_seed = 0
     c.reference_row = "A"  # the table's differences are to this row
     # Who runs the cells. "none": this process (any number of processes may run the same command
     # over one workdir: each cell is claimed first, tofjax.studies.claims). "local" / "slurm":
@@ -52,6 +58,12 @@ def get_config():
     c.slam_protocols = "tof_visual,shi_tomasi,no_ba,slam50,slam20,slam0"
     c.baselines = "nearest,idw"  # classical fills scored beside the model (tofjax.evaluation.baselines)
     c.eval_split = "test"
+    # A dataset whose eval_split is scored instead of train.data.root's ("": that one), e.g. a
+    # larger test set of unseen scenes (validation stays on train.data.root's val split).
+    c.eval_data_root = ""
+    # Keep the model's score of every evaluated record in cell.json ("per_sample"), for
+    # statistics over scenes as well as seeds (tofjax.studies.variance).
+    c.per_sample_scores = False
     c.eval_max_batches = -1  # -1: the whole split
     # The paper's numbers: "" = those packaged in tofjax.studies.paper (from PAPER_TABLES.md); or a
     # file laid out as PAPER_TABLES.md.

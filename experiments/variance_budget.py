@@ -1,0 +1,167 @@
+"""The variance budget of the ablation sweep (issue 31; tofjax/studies/variance.py says what it
+measures): rows A and F at the study's design (48x64, 320 steps), one source of randomness varied
+at a time, every cell scored record by record on 40 unseen test scenes.
+
+    python experiments/variance_budget.py run [--root runs/variance] [--replicates 5] \
+        [--sources init,data_order,augmentation] [--floor 1] [--stop_after_minutes 150]
+    python experiments/variance_budget.py export   # cells -> experiments/results/variance_budget/cells
+    python experiments/variance_budget.py report   # -> experiments/results/variance_budget/budget.{md,json,png}
+
+`run` writes the two datasets if missing (the sweep's own training data, make_data of
+experiments/configs/sweeps/ablation.py, and a test set of 40 scenes drawn with another seed),
+then trains the cells in an order that makes a partial run useful: the base cell (every source at
+seed 0) of both rows, the floor's replicate(s), then replicate 1 of every source, replicate 2 of
+every source, ... Each step is one `tofjax sweep` over ROOT/<source>/ (resumable: a finished cell
+is skipped, an interrupted one resumes from its checkpoint); after each, the finished cells are
+exported as compact records into the results folder, to be committed as they come.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+SWEEP_CONFIG = os.path.join(REPO, "experiments", "configs", "sweeps", "ablation.py")
+RESULTS = os.path.join(REPO, "experiments", "results", "variance_budget")
+# The large test set: 42 sequences of seed 1 (scene seeds 1000 + i, none of the training set's
+# 0..31), 40 of them test, dealt kind by kind (10 of each of the 4 kinds); 1 val and 1 train
+# sequence are there only because a split needs them.
+TEST_SET = dict(sequences=42, frames=12, height=48, width=64, seed=1, test_sequences=40, val_sequences=1,
+                balance_kinds=True)
+
+
+def make_data(root: str) -> tuple[str, str]:
+    from ml_collections import config_flags  # noqa: F401  (ml_collections present)
+
+    from tofjax.data.synthetic_dataset import DatasetSpec, write_dataset
+    from tofjax.studies.sweep import parse_list
+
+    sys.path.insert(0, os.path.dirname(SWEEP_CONFIG))
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ablation_sweep", SWEEP_CONFIG)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    md = module.get_config().make_data.to_dict()
+    md["slam_variants"] = tuple(parse_list(md["slam_variants"], "make_data.slam_variants"))
+    train, test = os.path.join(root, "data", "train"), os.path.join(root, "data", "test_large")
+    for where, fields in ((train, md), (test, TEST_SET)):
+        if not os.path.exists(os.path.join(where, "split.json")):
+            write_dataset(where, DatasetSpec(**fields), progress=False)
+    return train, test
+
+
+def plan(sources: list[str], replicates: int, floor: int) -> list[tuple[str, int]]:
+    """(vary, seed) in run order: the base cell, the floor, then replicate r of every source."""
+    steps = [("none", 0)] + [("none", s) for s in range(1, floor + 1)]
+    for r in range(1, replicates):
+        steps += [(source, r) for source in sources]
+    return steps
+
+
+def sweep_command(root: str, vary: str, seed: int, rows: str, train: str, test: str) -> list[str]:
+    return [sys.executable, "-m", "tofjax", "sweep", "--config", SWEEP_CONFIG, "--workdir", os.path.join(root, vary),
+            f"--config.rows={rows}", f"--config.seeds={seed}", f"--config.vary={vary}",
+            "--config.per_sample_scores=true", f"--config.eval_data_root={test}",
+            f"--config.train.data.root={train}", "--config.write_missing_data=false",
+            "--config.protocols=tof_visual", "--config.slam_rows=", "--config.baselines=",
+            "--config.external_rows="]
+
+
+def export(root: str, results: str) -> int:
+    from tofjax.studies import variance
+
+    return len(variance.export_cells(root, results))
+
+
+COMMITTED = os.path.join(REPO, "experiments", "results", "ablation_reference_init", "results.json")
+
+
+def committed_reference(rows=("A", "F")) -> dict:
+    """The committed study's paired F - A under ToF&Visual (every source moved, 4 test scenes)."""
+    import json
+
+    with open(COMMITTED, encoding="utf-8") as f:
+        study = json.load(f)
+    row = next(r for r in study["rows"] if r["row"] == rows[1])
+    d = row["diff_to_reference"]["tof_visual"]["rmse"]
+    return {"n": d["n"], "std": d["std"], "detectable": d["detectable"], "scenes": 4,
+            "cells": {(c["row"], c["seed"]): c for c in study["cells"] if c["row"] in rows}}
+
+
+def write_report(root: str, results: str, rows=("A", "F")) -> None:
+    """budget.json / budget.md / budget.png in `results` from its committed cell records."""
+    import json
+
+    from tofjax.studies import variance
+
+    records = variance.load_records(results)
+    scenes = variance.split_scenes(os.path.join(root, "data", "test_large"), "test")
+    ref = committed_reference(rows)
+    budgets = {m: variance.variance_budget(records, scenes, rows=rows, metric=m) for m in ("rmse", "rel")}
+    # The base cell is the committed study's seed-0 cell (every source at seed 0): its validation
+    # scores must be those, bit for bit, or the two studies do not pair.
+    base_check = {}
+    for r in records:
+        if r["source"] == "none" and r["seed"] == 0:
+            old = ref["cells"][(r["row"], 0)]["validation"]["tof_visual"]["model"]["rmse"]
+            base_check[r["row"]] = {"validation_rmse": r["validation"]["rmse"], "committed": old,
+                                    "equal": r["validation"]["rmse"] == old}
+    with open(os.path.join(results, "budget.json"), "w", encoding="utf-8") as f:
+        json.dump({"budgets": budgets, "base_cell_check": base_check,
+                   "reference": {k: v for k, v in ref.items() if k != "cells"}}, f, indent=1)
+    text = ["# Variance budget: rows A and F (tables written by experiments/variance_budget.py report)
+",
+            "Base cell = the committed study's seed-0 cell: " + ", ".join(
+                f"{row} validation RMSE {v['validation_rmse']:.6f} vs {v['committed']:.6f} "
+                f"({'equal' if v['equal'] else 'DIFFERENT'})" for row, v in base_check.items()) + "\n",
+            variance.report_markdown(budgets["rmse"], reference=ref),
+            variance.report_markdown(budgets["rel"])]
+    with open(os.path.join(results, "budget.md"), "w", encoding="utf-8") as f:
+        f.write("\n".join(text))
+    variance.save_figure(budgets["rmse"], os.path.join(results, "budget.png"))
+    print(f"wrote {results}/budget.md (+ .json, .png)")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("what", choices=("run", "export", "report"))
+    p.add_argument("--root", default=os.path.join(REPO, "runs", "variance"))
+    p.add_argument("--results", default=RESULTS)
+    p.add_argument("--rows", default="A,F")
+    p.add_argument("--sources", default="init,data_order,augmentation")
+    p.add_argument("--replicates", type=int, default=5, help="per source, the shared base cell included")
+    p.add_argument("--floor", type=int, default=1, help="extra replicates of the base cell")
+    p.add_argument("--stop_after_minutes", type=float, default=0.0, help="start no step after this (0: no limit)")
+    a = p.parse_args(argv)
+    if a.what == "export":
+        print(f"{export(a.root, a.results)} cell records in {a.results}/cells")
+        return 0
+    if a.what == "report":
+        write_report(a.root, a.results)
+        return 0
+    t0 = time.time()
+    train, test = make_data(a.root)
+    sources = [s for s in a.sources.split(",") if s]
+    steps = plan(sources, a.replicates, a.floor)
+    for i, (vary, seed) in enumerate(steps, 1):
+        if a.stop_after_minutes and time.time() - t0 > 60 * a.stop_after_minutes:
+            print(f"stopping before step {i}/{len(steps)} ({vary} seed {seed}): --stop_after_minutes", flush=True)
+            break
+        print(f"[{i}/{len(steps)}] vary={vary} seed={seed}", flush=True)
+        proc = subprocess.run(sweep_command(a.root, vary, seed, a.rows, train, test), cwd=REPO)
+        if proc.returncode != 0:
+            print(f"tofjax sweep exited {proc.returncode} at vary={vary} seed={seed}", file=sys.stderr)
+            return proc.returncode
+        print(f"  {export(a.root, a.results)} cell records exported", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""The variance budget's statistics (tofjax.studies.variance) on planted records: each source's
+spread of a cell and of the paired difference is found where it was planted, the floor reads
+bit-identical, the test-size curve follows the planted model x scene noise, and a cell.json
+without per-record scores is refused in one line."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tofjax.errors import DataError
+from tofjax.studies import variance
+
+SCENES = [f"seq{i:03d}_{k}" for i, k in enumerate(["corridor", "hall", "stairs", "courtyard"] * 10)]
+FRAMES = 3
+
+
+def _record(source, row, seed, per_scene):
+    per_record = [float(per_scene[s]) for s in SCENES for _ in range(FRAMES)]
+    return {"source": source, "row": row, "seed": seed, "step": 320, "seed_sources": {},
+            "test": {"rmse": float(np.mean(per_record)), "mae": 0.0, "rel": 0.0},
+            "test_per_record": {"rmse": per_record, "mae": per_record, "rel": per_record},
+            "validation": {"rmse": 1.0}, "validation_per_record": {}}
+
+
+def _planted(rng, sd_shared=0.0, sd_diff=0.0, sd_interaction=0.0, replicates=6):
+    """Records of one source: replicate r moves both rows by a shared shift (sd_shared), row F
+    alone by sd_diff, and each scene of each cell by sd_interaction (model x scene noise)."""
+    scene_level = {s: 3.0 + 0.5 * rng.standard_normal() for s in SCENES}
+    out = {"A": {}, "F": {}}
+    for r in range(replicates):
+        shared, own = sd_shared * rng.standard_normal(), sd_diff * rng.standard_normal()
+        for row, extra in (("A", 0.0), ("F", -0.1 + own)):
+            out[row][r] = {s: scene_level[s] + shared + extra + sd_interaction * rng.standard_normal()
+                           for s in SCENES}
+    return out
+
+
+def _records():
+    rng = np.random.default_rng(0)
+    records = []
+    base = _planted(rng, replicates=1)
+    for row in ("A", "F"):
+        records.append(_record("none", row, 0, base[row][0]))
+        records.append(_record("none", row, 1, base[row][0]))  # the floor: the same numbers again
+    plants = {"init": dict(sd_shared=0.2, sd_diff=0.05), "data_order": dict(sd_diff=0.15),
+              "augmentation": dict(sd_interaction=0.3)}
+    for i, (source, kw) in enumerate(plants.items()):
+        cells = _planted(np.random.default_rng(i + 1), **kw, replicates=12)
+        for row in ("A", "F"):
+            for r in range(1, 12):
+                records.append(_record(source, row, r, cells[row][r]))
+    return records
+
+
+def test_each_source_is_found_where_it_was_planted():
+    budget = variance.variance_budget(_records(), [s for s in SCENES for _ in range(FRAMES)], bootstrap=200,
+                                      subsets=50)
+    src = budget["sources"]
+    assert budget["all_scenes"] == 40 and set(src) == {"init", "data_order", "augmentation", "none"}
+    # The floor: the same cell twice, nothing moves.
+    assert src["none"]["bit_identical"] and src["none"]["difference"]["var"] == 0.0
+    # init moves both rows together (sd 0.2) and the difference by 0.05: pairing removes most.
+    assert src["init"]["cells"]["A"]["sd"] > 0.1 and src["init"]["difference"]["sd"] < 0.1
+    # data_order moves the difference by 0.15; intervals cover the planted values.
+    lo, hi = src["data_order"]["difference"]["ci"]
+    assert lo < 0.15 ** 2 < hi
+    # augmentation: model x scene noise of 0.3 per scene: on 40 scenes a mean moves by
+    # 0.3 sqrt(2 / 40) in the difference, on 4 scenes by 0.3 sqrt(2 / 4).
+    by_size = src["augmentation"]["by_test_size"]
+    assert by_size[4]["difference"] > 5 * src["augmentation"]["difference"]["var"]
+    assert math.sqrt(by_size[4]["difference"]) == pytest.approx(0.3 * math.sqrt(2 / 4), rel=0.35)
+    shares = budget["shares"]
+    assert sum(s["share"] for s in shares.values()) == pytest.approx(1.0)
+    assert shares["data_order"]["share"] > shares["init"]["share"]
+    md = variance.report_markdown(budget, reference={"n": 5, "std": 0.111, "detectable": 0.184, "scenes": 4})
+    assert "| data_order | 12 |" in md and "detectable 184 mm" in md
+
+
+def test_scene_means_and_refusals():
+    assert variance.scene_means([1.0, 3.0, None, 5.0], ["a", "a", "b", "b"]) == {"a": 2.0, "b": 5.0}
+    with pytest.raises(DataError, match="4 per-record scores for a split of 3 records"):
+        variance.scene_means([1.0] * 4, ["a"] * 3)
+    with pytest.raises(DataError, match="no per-record scores .*--config.per_sample_scores=true"):
+        variance.cell_record({"workdir": "w", "config": {}, "row": "A", "seed": 0}, "init")
+    records = [r for r in _records() if not (r["source"] == "none" and r["row"] == "F")]
+    with pytest.raises(DataError, match=r"the base cell \(vary=none, seed 0\) of rows A and F is missing"):
+        variance.variance_budget(records, SCENES)
+
+
+def test_balanced_subsets_deal_one_scene_of_each_kind_first():
+    rng = np.random.default_rng(1)
+    for subset in variance.balanced_subsets(SCENES, 4, 20, rng):
+        assert sorted(s.split("_")[1] for s in subset) == ["corridor", "courtyard", "hall", "stairs"]
+    assert len(variance.balanced_subsets(SCENES, 6, 3, rng)[0]) == 6
+
+
+def test_the_two_level_interval_covers_seeds_and_scenes():
+    rng = np.random.default_rng(3)
+    scenes = [f"s{j}" for j in range(30)]
+    scene_effect = {s: 0.2 * rng.standard_normal() for s in scenes}  # F - A differs by scene
+    a = [{s: 3.0 for s in scenes} for _ in range(6)]
+    b = [{s: 3.0 - 0.05 + scene_effect[s] + 0.01 * rng.standard_normal() for s in scenes} for _ in range(6)]
+    out = variance.two_level_bootstrap(a, b, bootstrap=1000)
+    # The seeds barely differ, so the paired t over seeds is narrow; the scenes' spread
+    # (0.2 / sqrt(30) = 0.037) is what the two-level interval adds.
+    seed_means = [np.mean([y[s] - x[s] for s in scenes]) for x, y in zip(a, b)]
+    assert np.std(seed_means, ddof=1) / np.sqrt(6) < 0.01
+    assert out["se"] == pytest.approx(np.std(list(scene_effect.values()), ddof=1) / np.sqrt(30), rel=0.3)
+    assert out["ci95"][0] < out["mean"] < out["ci95"][1] and out["seeds"] == 6 and out["scenes"] == 30
+    with pytest.raises(ValueError, match="same >= 2 seeds"):
+        variance.two_level_bootstrap(a[:1], b[:1])
