@@ -32,6 +32,9 @@ RESULTS = os.path.join(REPO, "experiments", "results", "variance_budget")
 # The large test set: 42 sequences of seed 1 (scene seeds 1000 + i, none of the training set's
 # 0..31), 40 of them test, dealt kind by kind (10 of each of the 4 kinds); 1 val and 1 train
 # sequence are there only because a split needs them.
+# Every cell also keeps a moving average of its weights (it does not change the training), scored
+# beside the trained weights: the averaging lever, measured on the budget's own cells.
+EMA_DECAY = 0.99
 TEST_SET = dict(sequences=42, frames=12, height=48, width=64, seed=1, test_sequences=40, val_sequences=1,
                 balance_kinds=True)
 
@@ -71,7 +74,7 @@ def sweep_command(root: str, vary: str, seed: int, rows: str, train: str, test: 
             "--config.per_sample_scores=true", f"--config.eval_data_root={test}",
             f"--config.train.data.root={train}", "--config.write_missing_data=false",
             "--config.protocols=tof_visual", "--config.slam_rows=", "--config.baselines=",
-            "--config.external_rows="]
+            "--config.external_rows=", f"--config.train.ema_decay={EMA_DECAY}", "--config.weights=model,ema"]
 
 
 def export(root: str, results: str) -> int:
@@ -105,6 +108,17 @@ def write_report(root: str, results: str, rows=("A", "F")) -> None:
     scenes = variance.split_scenes(os.path.join(root, "data", "test_large"), "test")
     ref = committed_reference(rows)
     budgets = {m: variance.variance_budget(records, scenes, rows=rows, metric=m) for m in ("rmse", "rel")}
+    # The moving average, where every cell has one: its own budget, and its paired effect on
+    # each cell's score (the same training run scored twice).
+    ema = None
+    if all("ema" in r.get("by_weights", {}) for r in records):
+        averaged = variance.with_weights(records, "ema")
+        from tofjax.studies import paired
+
+        ema = {"budget": variance.variance_budget(averaged, scenes, rows=rows, metric="rmse"),
+               "effect": {row: paired.paired_difference([r["test"]["rmse"] for r in averaged if r["row"] == row],
+                                                        [r["test"]["rmse"] for r in records if r["row"] == row])
+                          for row in rows}}
     # The base cell is the committed study's seed-0 cell (every source at seed 0): its validation
     # scores must be those, bit for bit, or the two studies do not pair.
     base_check = {}
@@ -114,7 +128,7 @@ def write_report(root: str, results: str, rows=("A", "F")) -> None:
             base_check[r["row"]] = {"validation_rmse": r["validation"]["rmse"], "committed": old,
                                     "equal": r["validation"]["rmse"] == old}
     with open(os.path.join(results, "budget.json"), "w", encoding="utf-8") as f:
-        json.dump({"budgets": budgets, "base_cell_check": base_check,
+        json.dump({"budgets": budgets, "ema": ema, "base_cell_check": base_check,
                    "reference": {k: v for k, v in ref.items() if k != "cells"}}, f, indent=1)
     text = ["# Variance budget: rows A and F (tables written by experiments/variance_budget.py report)
 ",
@@ -123,6 +137,12 @@ def write_report(root: str, results: str, rows=("A", "F")) -> None:
                 f"({'equal' if v['equal'] else 'DIFFERENT'})" for row, v in base_check.items()) + "\n",
             variance.report_markdown(budgets["rmse"], reference=ref),
             variance.report_markdown(budgets["rel"])]
+    if ema is not None:
+        text += [f"## The moving average of the weights (decay {EMA_DECAY}), scored beside the trained weights\n",
+                 "Paired over the same training runs, EMA minus trained weights, test RMSE in mm: " + "; ".join(
+                     f"{row} {1000 * e['mean']:+.1f} [{1000 * e['ci95'][0]:+.1f}, {1000 * e['ci95'][1]:+.1f}] "
+                     f"over {e['n']} cells" for row, e in ema["effect"].items()) + ".\n",
+                 variance.report_markdown(ema["budget"])]
     with open(os.path.join(results, "budget.md"), "w", encoding="utf-8") as f:
         f.write("\n".join(text))
     variance.save_figure(budgets["rmse"], os.path.join(results, "budget.png"))

@@ -1,8 +1,9 @@
 """CI's short version of the fault-injection soak (experiments/fault_soak.py, figures in
 docs/RELIABILITY.md): real processes killed at random moments, then compared with an undisturbed
 run. `train`: one SIGKILL and one SIGTERM of `tofjax train`, each restarted: the final state and
-losses are the undisturbed run's, bit for bit. `sweep`: 3 workers on one sweep, one SIGKILLed
-and replaced: every cell finished once, no lock left, tables bit for bit."""
+losses are the undisturbed run's, bit for bit. The sweep soak (3 workers, one SIGKILLed and
+replaced) is not run here: it takes ~6 minutes, and tests/test_sweep.py SIGKILLs a sweep worker
+mid-cell and checks the takeover; `python experiments/fault_soak.py sweep --short` runs it."""
 
 from __future__ import annotations
 
@@ -34,11 +35,3 @@ def test_training_killed_and_restarted_ends_bit_for_bit(tmp_path):
     for series in result["series"]:
         assert len(series["kills"]) == 1 and series["ok"], series
         assert any(len(run["exit_statuses"]) > 1 for run in series["runs"])  # really interrupted
-
-
-@pytest.mark.slow
-def test_sweep_workers_killed_and_replaced_lose_and_double_nothing(tmp_path):
-    result = _soak("sweep", tmp_path)["sweep"]
-    assert len(result["kills"]) == 1 and -9 in result["exit_statuses"], result
-    assert result["ok"] and not result["locks_left"], result
-    assert set(result["finished_lines"].values()) == {1} and len(result["finished_lines"]) == 3

@@ -295,3 +295,42 @@ def test_validation_needs_the_evaluator_handed_in(tmp_path):
         train.train_and_evaluate(cfg, str(tmp_path / "run"), model=TinyNet(), progress=False,
                                  loader_fn=loader_fn_for(make_records(8, 16, 24, 8)))
     assert not (tmp_path / "run").exists()
+
+
+def test_the_moving_average_of_the_weights_follows_its_recursion_and_changes_no_trained_weight(tmp_path):
+    """config.ema_decay: the average is e + (1 - d_t) (x_t - e), d_t = min(decay, (1 + t) / (10 + t)),
+    over the weights and BatchNorm statistics after each step t, from the initial ones; training
+    itself is the same as without it, bit for bit; and it is saved and restored with the state."""
+    from tofjax.training import checkpointing
+
+    decay, steps = 0.6, 4
+    with_ema = _train(tmp_path / "ema", steps, ema_decay=decay, checkpoint_every_steps=1, keep_checkpoints=10)
+    plain = _train(tmp_path / "plain", steps)
+    assert plain.ema is None
+    jax.tree.map(np.testing.assert_array_equal, (with_ema.params, with_ema.batch_stats),
+                 (plain.params, plain.batch_stats))
+    cfg = tiny_config(num_train_steps=steps, ema_decay=decay)
+    init = train.create_train_state(train.run_keys(cfg)[0], cfg, TinyNet(), 2)
+    target = {"params": init.params, "batch_stats": init.batch_stats}
+    expected = jax.tree.map(lambda x: np.asarray(x, np.float64), target)
+    for t in range(1, steps + 1):
+        x = checkpointing.restore_variables(str(tmp_path / "ema"), t, target)
+        d = min(decay, (1 + t) / (10 + t))
+        expected = jax.tree.map(lambda e, v: e + (1 - d) * (np.asarray(v, np.float64) - e), expected, x)
+    got = checkpointing.restore_variables(str(tmp_path / "ema"), steps, {"ema": target})["ema"]
+    jax.tree.map(lambda g, e: np.testing.assert_allclose(g, e, rtol=1e-5, atol=1e-7), got, expected)
+    jax.tree.map(lambda g, e: np.testing.assert_array_equal(g, e), got,
+                 {"params": with_ema.ema["params"], "batch_stats": with_ema.ema["batch_stats"]})
+    assert not np.allclose(got["params"]["Conv_0"]["kernel"], with_ema.params["Conv_0"]["kernel"])
+    with pytest.raises(errors.ConfigError, match=r"config.ema_decay=1.0: use 0 \(off\) or a decay in \(0, 1\)"):
+        train.create_train_state(train.run_keys(cfg)[0], tiny_config(ema_decay=1.0), TinyNet(), 2)
+
+
+def test_scoring_the_average_of_a_run_trained_without_one_is_one_line(tmp_path):
+    from tofjax import inference
+
+    _train(tmp_path / "plain", 1)
+    with pytest.raises(errors.CheckpointError, match="trained without a moving average of its weights"):
+        inference.load_checkpoint(str(tmp_path / "plain"), weights="ema")
+    with pytest.raises(errors.CheckpointError, match="weights='swa': use one of model, ema"):
+        inference.load_checkpoint(str(tmp_path / "plain"), weights="swa")

@@ -39,12 +39,18 @@ def abstract_variables(config: ml_collections.ConfigDict, model, mesh) -> dict:
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep), shapes)
 
 
-def load_checkpoint(workdir: str, checkpoint: str | int | None = None, mesh=None):
+WEIGHTS = ("model", "ema")
+
+
+def load_checkpoint(workdir: str, checkpoint: str | int | None = None, mesh=None, weights: str = "model"):
     """Restore a run for inference -> (config, model, variables, step). Checks before it builds.
 
     checkpoint: "latest", "best" or a step number (None: latest). The variables are replicated on
-    `mesh` (default: all devices).
+    `mesh` (default: all devices). weights: "model" (the trained weights) or "ema" (their moving
+    average, kept by a run trained with config.ema_decay > 0).
     """
+    if weights not in WEIGHTS:
+        raise CheckpointError(f"weights={weights!r}: use one of {', '.join(WEIGHTS)}")
     if not os.path.isdir(workdir):
         raise CheckpointError(f"{workdir}: no such workdir")
     if not os.path.isdir(checkpointing.checkpoint_dir(workdir)):
@@ -52,14 +58,20 @@ def load_checkpoint(workdir: str, checkpoint: str | int | None = None, mesh=None
     manager = checkpointing.make_manager(workdir, read_only=True)
     step = checkpointing.resolve_step(manager, checkpoint)
     config = ml_collections.ConfigDict(checkpointing.read_config(manager, step))
+    if weights == "ema" and not float(config.get("ema_decay", 0.0)) > 0:
+        manager.close()
+        raise CheckpointError(f"{workdir}: trained without a moving average of its weights "
+                              "(config.ema_decay 0); score its own weights (weights 'model')")
     mesh = mesh or parallel.make_mesh()
     model = build_model(config)
     target = abstract_variables(config, model, mesh)
     steps = list(manager.all_steps())
     manager.close()
     try:
-        variables = checkpointing.restore_variables(
-            workdir, step, target)
+        if weights == "ema":
+            variables = checkpointing.restore_variables(workdir, step, {"ema": target})["ema"]
+        else:
+            variables = checkpointing.restore_variables(workdir, step, target)
     except UnreadableCheckpointError as e:
         others = sorted(s for s in steps if s != step)
         if not others:

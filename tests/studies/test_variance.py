@@ -112,3 +112,50 @@ def test_the_two_level_interval_covers_seeds_and_scenes():
     assert out["ci95"][0] < out["mean"] < out["ci95"][1] and out["seeds"] == 6 and out["scenes"] == 30
     with pytest.raises(ValueError, match="same >= 2 seeds"):
         variance.two_level_bootstrap(a[:1], b[:1])
+
+
+def test_a_budget_sweep_cell_keeps_its_seeds_per_record_scores_and_both_weights(tmp_path, monkeypatch):
+    """The sweep's plumbing for the budget and the levers (training and scoring stood in for):
+    vary / fixed_seed reach the cell's config, eval_data_root the test scoring (validation stays on
+    the training data), per_sample_scores and weights=model,ema what cell.json keeps."""
+    import json
+    import os
+
+    from tofjax.commands import sweep as sweep_cmd
+    from tofjax.data import loaders
+    from tofjax.studies import sweep
+
+    calls = []
+
+    def evaluate_cell(workdir, config, protocols, sweep_config, split=None, data_root=None, per_sample=None,
+                      weights="model"):
+        calls.append((split or "test", data_root or "", weights))
+        value = 1.0 if weights == "model" else 0.5
+        if per_sample is not None:
+            per_sample.update({p: {"rmse": [value, value], "mae": [0.1, 0.1], "rel": [0.2, None]} for p in protocols})
+        return {p: {"model": {"rmse": value, "mae": 0.1, "rel": 0.2}} for p in protocols}
+
+    monkeypatch.setattr(sweep, "train_cell", lambda cfg, wd, progress, **kw: os.makedirs(wd, exist_ok=True) or 0.0)
+    monkeypatch.setattr(sweep, "evaluate_cell", evaluate_cell)
+    monkeypatch.setattr(sweep, "check_inputs", lambda *args: None)
+    monkeypatch.setattr(loaders, "num_split_samples", lambda *args: 2)
+    config = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+                          "experiments", "configs", "sweeps", "ablation.py")
+    rc = sweep_cmd.main(["--config", config, "--workdir", str(tmp_path), "--config.rows=A", "--config.seeds=3",
+                         "--config.write_missing_data=false", "--config.vary=data_order", "--config.fixed_seed=1",
+                         "--config.eval_data_root=/somewhere/large_test", "--config.per_sample_scores=true",
+                         "--config.protocols=tof_visual", "--config.slam_rows=", "--config.baselines=",
+                         "--config.external_rows=", "--config.weights=model,ema", "--config.train.ema_decay=0.99"])
+    assert rc == 0
+    cell = json.loads((tmp_path / "A" / "seed_3" / "cell.json").read_text())
+    assert cell["config"]["seed_sources"] == {"init": 1, "data_order": 3, "augmentation": 1, "step_keys": 1}
+    assert ("val", "", "model") in calls and ("test", "/somewhere/large_test", "model") in calls
+    assert ("test", "/somewhere/large_test", "ema") in calls
+    assert cell["results"]["tof_visual"]["model"]["rmse"] == 1.0 and cell["weights"] == "model"
+    assert cell["by_weights"]["ema"]["results"]["tof_visual"]["model"]["rmse"] == 0.5
+    assert cell["per_sample"]["results"]["tof_visual"]["rel"] == [0.2, None]
+    record = variance.cell_record(cell, "data_order")
+    assert record["test"]["rmse"] == 1.0 and record["test_per_record"]["rmse"] == [1.0, 1.0]
+    # Asking for the average of a run trained without one is refused before any work.
+    assert sweep_cmd.main(["--config", config, "--workdir", str(tmp_path / "b"), "--config.rows=A",
+                           "--config.write_missing_data=false", "--config.weights=ema"]) == 2

@@ -31,6 +31,9 @@ def _define(fv):
     flags.DEFINE_string("workdir", None, "run folder written by `tofjax train`", flag_values=fv)
     flags.DEFINE_string("checkpoint", "latest", "latest, best (validation RMSE) or a step number", flag_values=fv)
     flags.DEFINE_string("split", "test", "dataset split", flag_values=fv)
+    flags.DEFINE_enum("weights", "model", ["model", "ema"],
+                      "model: the trained weights; ema: their moving average (a run trained with "
+                      "--config.ema_decay > 0)", flag_values=fv)
     flags.DEFINE_string("protocol", "tof", "tof, tof_visual, slam50, slam20, slam0, shi_tomasi, no_ba, a comma list, or all",
                         flag_values=fv)
     flags.DEFINE_string("data_root", None, "dataset folder (default: the one in the checkpoint's config)",
@@ -63,7 +66,7 @@ def main(argv: list[str]) -> int:
     summary = evaluate.evaluate_workdir(
         fv.workdir, split=fv.split, protocols=protocols, checkpoint=fv.checkpoint, data_root=fv.data_root,
         methods=("model",) + extra, max_batches=fv.max_batches, num_panels=fv.num_panels,
-        out_dir=fv.out, progress=fv.progress, fit=fv.fit, skip_missing=fv.protocol == "all")
+        out_dir=fv.out, progress=fv.progress, fit=fv.fit, skip_missing=fv.protocol == "all", weights=fv.weights)
     if not parallel.is_primary():
         return 0
     skipped = {p: item["skipped"] for p, item in summary.items() if "skipped" in item}

@@ -89,4 +89,8 @@ def get_config() -> ml_collections.ConfigDict:
     # fast_compile_options): ~20 s instead of ~30 s at the sweep's size, with sums computed less
     # exactly (other numbers in the 4th-5th digit) and 37 % slower steps at 240x320. CPU only.
     c.fast_compile = False
+    # > 0: also keep an exponential moving average (Polyak) of the weights and of the BatchNorm
+    # statistics, decay min(ema_decay, (1 + t) / (10 + t)) at step t; `tofjax eval --weights ema`
+    # scores it. It never feeds back into training: the trained weights are the same either way.
+    c.ema_decay = 0.0
     return c

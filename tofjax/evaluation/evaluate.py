@@ -139,7 +139,8 @@ def evaluate_workdir(workdir: str, *, split: str = "test", protocols: Sequence[s
                      checkpoint: str | int | None = None, data_root: str | None = None,
                      methods: Sequence[str] = ("model",) + baselines.BASELINES, max_batches: int = -1,
                      num_panels: int = 4, out_dir: str | None = None, progress: bool = True,
-                     fit: str | None = None, skip_missing: bool = False, keep_samples: bool = False) -> dict:
+                     fit: str | None = None, skip_missing: bool = False, keep_samples: bool = False,
+                     weights: str = "model") -> dict:
     """Evaluate a checkpoint of `workdir` under each protocol; write one report folder per protocol.
 
     Returns {protocol: {"results": ..., "paths": ...}}, and {protocol: {"skipped": reason}} for a
@@ -147,12 +148,13 @@ def evaluate_workdir(workdir: str, *, split: str = "test", protocols: Sequence[s
     before anything is evaluated). Reports go to out_dir (default
     WORKDIR/eval/step_<k>)/<split>_<protocol>/. fit: None evaluates only records of the config's
     size; "none" / "crop" / "pad" any size (`any_size_source`). keep_samples: see Evaluator.
+    weights: "model" or "ema" (inference.load_checkpoint).
     """
     from tofjax.evaluation import report
 
     mesh = parallel.make_mesh()
     methods = ("model",) + tuple(m for m in methods if m != "model")
-    config, model, variables, step = inference.load_checkpoint(workdir, checkpoint, mesh)
+    config, model, variables, step = inference.load_checkpoint(workdir, checkpoint, mesh, weights=weights)
     if data_root:
         config.data.root = data_root
     summary = {}
@@ -176,8 +178,9 @@ def evaluate_workdir(workdir: str, *, split: str = "test", protocols: Sequence[s
         if not parallel.is_primary():  # the report is process 0's
             summary[protocol] = {"results": results, "paths": {}}
             continue
-        where = os.path.join(out_dir, f"{split}_{protocol}")
+        where = os.path.join(out_dir, f"{split}_{protocol}" + ("_ema" if weights == "ema" else ""))
         meta = {"workdir": os.path.abspath(workdir), "step": step, "split": split, "protocol": protocol,
+                "weights": weights,
                 "data_root": config.data.root, "config_name": config.get("name", "")}
         paths = report.write_eval_report(where, results, panels, title=f"{split} / {protocol} (step {step})",
                                          max_depth=float(config.model.max_depth), meta=meta)

@@ -197,18 +197,19 @@ def _add_train_time(workdir: str, seconds: float, how: str, group: list | None =
 
 
 def evaluate_cell(workdir: str, config, protocols, sweep_config, split: str | None = None,
-                  data_root: str | None = None, per_sample: dict | None = None) -> dict:
+                  data_root: str | None = None, per_sample: dict | None = None, weights: str = "model") -> dict:
     """Scores of the cell's final checkpoint on `split` (default sweep_config.eval_split) of
     `data_root` (default the cell's dataset): {protocol: {method: {metric: value}}} (internal
     units: metres, REL as a fraction). per_sample, a dict: filled with the model's score of every
-    record, {protocol: {metric: [value or None, ...]}} in the split's order."""
+    record, {protocol: {metric: [value or None, ...]}} in the split's order. weights: "model" or
+    "ema" (the moving average of a cell trained with train.ema_decay > 0)."""
     from tofjax.evaluation import evaluate
 
     methods = ("model",) + tuple(parse_list(sweep_config.baselines, "baselines"))
     summary = evaluate.evaluate_workdir(workdir, split=split or sweep_config.eval_split, protocols=protocols,
                                         checkpoint="latest", methods=methods, data_root=data_root or None,
                                         max_batches=sweep_config.eval_max_batches, num_panels=0,
-                                        progress=False, keep_samples=per_sample is not None)
+                                        progress=False, keep_samples=per_sample is not None, weights=weights)
     if per_sample is not None:
         per_sample.update({p: item["results"]["model"]["per_sample"] for p, item in summary.items()})
     return {p: {m: {k: float(v) for k, v in r["metrics"].items()} for m, r in item["results"].items()}
@@ -253,6 +254,7 @@ def check_inputs(config, rows) -> None:
     from tofjax.errors import DataError
 
     check_seed_design(config)
+    weight_list(config)
     train_cfg = config.train
     if not os.path.isdir(train_cfg.data.root):
         raise DataError(f"config.train.data.root={train_cfg.data.root!r}: no such folder "
@@ -267,6 +269,18 @@ def check_inputs(config, rows) -> None:
         reason = loaders.missing_inputs(eval_cfg, config.eval_split, p)
         if reason:
             raise DataError(f"protocol {p}: {reason}")
+
+
+def weight_list(config) -> list[str]:
+    """config.weights: the weights scored, "model" and / or "ema" (the first fills the tables)."""
+    from tofjax.inference import WEIGHTS
+
+    ws = parse_list(config.get("weights", "model"), "weights")
+    if not ws or len(set(ws)) != len(ws) or any(w not in WEIGHTS for w in ws):
+        raise ConfigError(f"config.weights={config.get('weights')!r}: a comma list of {', '.join(WEIGHTS)}")
+    if "ema" in ws and not float(config.train.get("ema_decay", 0.0)) > 0:
+        raise ConfigError("config.weights names ema: train with --config.train.ema_decay > 0 (e.g. 0.99)")
+    return ws
 
 
 def check_seed_design(config) -> None:
@@ -628,14 +642,21 @@ def _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, pr
             # once per cell and chooses nothing (the final checkpoint, no selection).
             t_val = time.perf_counter()
             keep = bool(config.get("per_sample_scores", False))
-            per_sample = {"validation": {}, "results": {}} if keep else {}
-            validation = (evaluate_cell(wd, cfg, validation_protocols(config), config, split=cfg.data.val_split,
-                                        per_sample=per_sample.get("validation"))
-                          if loaders.num_split_samples(cfg, cfg.data.val_split) else {})  # a dataset without a val split
-            validated = time.perf_counter() - t_val
-            t_eval = time.perf_counter()
-            scores = evaluate_cell(wd, cfg, protocols, config, data_root=config.get("eval_data_root", ""),
-                                   per_sample=per_sample.get("results"))
+            has_val = loaders.num_split_samples(cfg, cfg.data.val_split) > 0  # a dataset may have no val split
+            by_weights = {}
+            for w in weight_list(config):  # the first is the tables'; the others are kept beside
+                per_sample = {"validation": {}, "results": {}} if keep else {}
+                validation = (evaluate_cell(wd, cfg, validation_protocols(config), config, split=cfg.data.val_split,
+                                            per_sample=per_sample.get("validation"), weights=w) if has_val else {})
+                if not by_weights:
+                    validated = time.perf_counter() - t_val
+                    t_eval = time.perf_counter()
+                scores = evaluate_cell(wd, cfg, protocols, config, data_root=config.get("eval_data_root", ""),
+                                       per_sample=per_sample.get("results"), weights=w)
+                by_weights[w] = {"results": scores, "validation": validation,
+                                 **({"per_sample": per_sample} if keep else {})}
+            first = by_weights[weight_list(config)[0]]
+            scores, validation, per_sample = first["results"], first["validation"], first.get("per_sample", {})
             evaluated = time.perf_counter() - t_eval
             step = parallel.from_primary(f"step {row} {s}", trained_step(wd))
             stop = next((why for why in parallel.gather_json("stop", preemption.requested()) if why), None)
@@ -652,6 +673,9 @@ def _work_on_cells(config, workdir, rows, seeds, k, results, held, line, ran, pr
                            "validation_split": cfg.data.val_split, "validation": validation,
                            "seconds": {"train": timing.get("seconds"), "validate": validated, "evaluate": evaluated},
                            **({"per_sample": per_sample} if keep else {}),
+                           **({"weights": weight_list(config)[0],
+                               "by_weights": {w: v for w, v in by_weights.items() if w != weight_list(config)[0]}}
+                              if len(by_weights) > 1 or weight_list(config)[0] != "model" else {}),
                            "provenance": {"train": timing.get("provenance", []), "evaluate": provenance(held.hosts)}}
             _write_json(os.path.join(wd, CELL_FILE), cell_result)
             results[cell] = cell_result

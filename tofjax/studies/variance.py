@@ -65,14 +65,37 @@ def cell_record(cell: dict, source: str, protocol: str = "tof_visual") -> dict:
                         "--config.per_sample_scores=true)")
     cfg = cell["config"]
     out = {"source": source, "row": cell["row"], "seed": int(cell["seed"]), "step": cell["step"],
-           "seed_sources": cfg.get("seed_sources", {}), "protocol": protocol,
+           "seed_sources": cfg.get("seed_sources", {}), "ema_decay": cfg.get("ema_decay", 0.0),
+           "protocol": protocol, "weights": cell.get("weights", "model"),
            "train_seconds": cell.get("train_seconds"), "provenance": cell.get("provenance", {})}
+    out.update(_scores(cell, protocol))
+    # Other weights of the same training run (sweep config.weights, e.g. the moving average).
+    out["by_weights"] = {w: _scores(v, protocol) for w, v in cell.get("by_weights", {}).items()}
+    return out
+
+
+def _scores(cell: dict, protocol: str) -> dict:
+    out = {}
     for split, per_key in (("results", "test"), ("validation", "validation")):
         scores = cell[split][protocol]["model"]
         per = cell["per_sample"][split][protocol]
         out[per_key] = {m: float(scores[m]) for m in KEPT_METRICS}
         out[per_key + "_per_record"] = {m: [None if v is None else float(f"{v:.7g}") for v in per[m]]
                                          for m in KEPT_METRICS}
+    return out
+
+
+def with_weights(records: Sequence[dict], weights: str) -> list[dict]:
+    """The records scored with `weights` ("model", "ema", ...) in place of their main scores;
+    a record without them is an error naming it."""
+    out = []
+    for r in records:
+        if r.get("weights", "model") == weights:
+            out.append(r)
+            continue
+        if weights not in r.get("by_weights", {}):
+            raise DataError(f"cell {r['source']}/{r['row']}/seed_{r['seed']}: not scored with weights {weights!r}")
+        out.append({**r, **r["by_weights"][weights], "weights": weights})
     return out
 
 

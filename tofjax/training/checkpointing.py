@@ -39,7 +39,8 @@ RESUME_FREE = frozenset({"name", "log_every_steps", "checkpoint_every_steps", "k
 # Fields added after checkpoints (and sweep cells) were written, with the value that behaves as
 # the code did before: a saved config without one is read as having that value.
 ADDED_FIELDS = {"data.max_unreadable": 0, "fast_compile": False, "seed_sources.init": -1,
-                "seed_sources.data_order": -1, "seed_sources.augmentation": -1, "seed_sources.step_keys": -1}
+                "seed_sources.data_order": -1, "seed_sources.augmentation": -1, "seed_sources.step_keys": -1,
+                "ema_decay": 0.0}
 # Fields of older configs that are gone: the depth range is model.max_depth alone (older runs
 # carried copies in data. and loss.; tofjax wrote them equal to the model's).
 REMOVED_FIELDS = ("data.max_depth", "loss.max_depth")

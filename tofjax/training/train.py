@@ -24,6 +24,7 @@ import ml_collections
 import numpy as np
 import optax
 
+from flax import struct
 from flax.training import train_state
 from jax import flatten_util
 
@@ -54,6 +55,10 @@ class TrainState(train_state.TrainState):
     """
 
     batch_stats: Any = None
+    # config.ema_decay > 0: {"params", "batch_stats"} averaged over the steps (`ema_update`);
+    # None otherwise (nothing saved, nothing computed).
+    ema: Any = None
+    ema_decay: float = struct.field(pytree_node=False, default=0.0)
 
     @classmethod
     def create(cls, *, apply_fn, params, tx, **kwargs):
@@ -144,9 +149,27 @@ def make_optimizer(config: ml_collections.ConfigDict, steps_per_epoch: int) -> o
 def train_state_from_variables(variables: dict, config, model, steps_per_epoch: int) -> TrainState:
     """A fresh TrainState (step 0, new optimiser state) around given variables, e.g. converted
     reference weights."""
+    decay = float(config.get("ema_decay", 0.0))
+    if not 0.0 <= decay < 1.0:
+        raise ConfigError(f"config.ema_decay={decay}: use 0 (off) or a decay in (0, 1)")
+    stats = variables.get("batch_stats", {})
+    # Own buffers: the state is donated to the step, and an alias of params would be donated twice.
+    ema = jax.tree.map(jnp.copy, {"params": variables["params"], "batch_stats": stats}) if decay > 0 else None
     return TrainState.create(apply_fn=model.apply, params=variables["params"],
-                             tx=make_optimizer(config, steps_per_epoch),
-                             batch_stats=variables.get("batch_stats", {}))
+                             tx=make_optimizer(config, steps_per_epoch), batch_stats=stats,
+                             ema=ema, ema_decay=decay)
+
+
+def ema_update(ema: dict, params, batch_stats, decay: float, count: jax.Array) -> dict:
+    """One step of the weights' moving average: e + (1 - d) (x - e) with d = min(decay,
+    (1 + count) / (10 + count)) (the warm-up of TF's ExponentialMovingAverage, so the first steps
+    do not weigh the initial draws for long). The BatchNorm running statistics are averaged
+    alongside the weights, as timm's ModelEmaV2 averages every buffer: the averaged weights and
+    statistics come from the same steps."""
+    count = jnp.asarray(count, jnp.float32)
+    d = jnp.minimum(jnp.float32(decay), (1.0 + count) / (10.0 + count))
+    target = {"params": params, "batch_stats": batch_stats}
+    return jax.tree.map(lambda e, x: e + (1.0 - d) * (x - e), ema, target)
 
 
 def abstract_train_state(config, model, steps_per_epoch: int, mesh) -> TrainState:
@@ -205,6 +228,9 @@ def apply_update(state: TrainState, loss: jax.Array, grads, new_stats) -> tuple[
     updated = state.apply_gradients(grads=grads, batch_stats=new_stats)
     # Select per leaf rather than lax.cond so both branches stay one fused program.
     kept = jax.tree.map(lambda new, old: jnp.where(finite, new, old), updated, state)
+    if state.ema is not None:  # a skipped step leaves the average as it was, too
+        moved = ema_update(state.ema, kept.params, kept.batch_stats, state.ema_decay, state.step + 1)
+        kept = kept.replace(ema=jax.tree.map(lambda new, old: jnp.where(finite, new, old), moved, state.ema))
     return kept.replace(step=state.step + 1), finite, jnp.sqrt(squares)
 
 

@@ -64,6 +64,10 @@ def get_config():
     # Keep the model's score of every evaluated record in cell.json ("per_sample"), for
     # statistics over scenes as well as seeds (tofjax.studies.variance).
     c.per_sample_scores = False
+    # The weights scored: "model" (the trained ones), "ema" (their moving average; needs
+    # train.ema_decay > 0), or both, "model,ema": the first fills the tables, the other is kept in
+    # each cell.json's by_weights (the same training run, so the two pair exactly).
+    c.weights = "model"
     c.eval_max_batches = -1  # -1: the whole split
     # The paper's numbers: "" = those packaged in tofjax.studies.paper (from PAPER_TABLES.md); or a
     # file laid out as PAPER_TABLES.md.
