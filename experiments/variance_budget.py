@@ -130,8 +130,7 @@ def write_report(root: str, results: str, rows=("A", "F")) -> None:
     with open(os.path.join(results, "budget.json"), "w", encoding="utf-8") as f:
         json.dump({"budgets": budgets, "ema": ema, "base_cell_check": base_check,
                    "reference": {k: v for k, v in ref.items() if k != "cells"}}, f, indent=1)
-    text = ["# Variance budget: rows A and F (tables written by experiments/variance_budget.py report)
-",
+    text = ["# Variance budget: rows A and F (tables written by experiments/variance_budget.py report)\n",
             "Base cell = the committed study's seed-0 cell: " + ", ".join(
                 f"{row} validation RMSE {v['validation_rmse']:.6f} vs {v['committed']:.6f} "
                 f"({'equal' if v['equal'] else 'DIFFERENT'})" for row, v in base_check.items()) + "\n",

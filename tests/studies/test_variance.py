@@ -159,3 +159,36 @@ def test_a_budget_sweep_cell_keeps_its_seeds_per_record_scores_and_both_weights(
     # Asking for the average of a run trained without one is refused before any work.
     assert sweep_cmd.main(["--config", config, "--workdir", str(tmp_path / "b"), "--config.rows=A",
                            "--config.write_missing_data=false", "--config.weights=ema"]) == 2
+
+
+def test_the_budget_runner_plans_a_useful_order_and_reports_from_committed_records(tmp_path, monkeypatch):
+    """experiments/variance_budget.py: the base cell first, the floor, then replicate r of every
+    source; `report` writes budget.{md,json,png} from the cell records alone (planted here)."""
+    import importlib.util
+    import json
+    import os
+
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    spec = importlib.util.spec_from_file_location("variance_budget", os.path.join(repo, "experiments",
+                                                                                 "variance_budget.py"))
+    runner = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(runner)
+    assert runner.plan(["init", "data_order"], 3, 1) == [("none", 0), ("none", 1), ("init", 1), ("data_order", 1),
+                                                         ("init", 2), ("data_order", 2)]
+    results, root = tmp_path / "results", tmp_path / "root"
+    for r in _records():
+        r["by_weights"] = {"ema": {k: r[k] for k in ("test", "test_per_record", "validation",
+                                                      "validation_per_record")}}
+        path = results / "cells" / r["source"] / r["row"] / f"seed_{r['seed']}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(r))
+    split = {"test": [{"rgb_name": f"{s}/color/{f:06d}.png", "gt_name": "x", "guide_name": "x"}
+                      for s in SCENES for f in range(FRAMES)], "train": [], "val": []}
+    (root / "data" / "test_large").mkdir(parents=True)
+    (root / "data" / "test_large" / "split.json").write_text(json.dumps(split))
+    runner.write_report(str(root), str(results))
+    md = (results / "budget.md").read_text()
+    assert "| data_order | 12 |" in md and "The moving average of the weights" in md
+    assert "A validation RMSE" in md  # the base cell checked against the committed study's
+    assert json.loads((results / "budget.json").read_text())["ema"]["effect"]["A"]["n"] == 35
+    assert (results / "budget.png").stat().st_size > 0

@@ -311,12 +311,16 @@ def summed_training_variance(budget: dict, test_size: int | None = None) -> dict
 
 # -- the report --
 
-def _mm(var: float | None) -> str:
+def _mm(var: float | None) -> str:  # (the square root of a variance, x 1000: mm, or REL x 1e-3)
     return "-" if var is None else f"{1000 * math.sqrt(max(var, 0.0)):.0f}"
 
 
 def _ci_mm(ci) -> str:
     return "-" if ci is None else f"[{1000 * math.sqrt(ci[0]):.0f}, {1000 * math.sqrt(ci[1]):.0f}]"
+
+
+def _unit(metric: str) -> str:
+    return "units of 1e-3" if metric == "rel" else "mm"
 
 
 def report_markdown(budget: dict, *, seeds: int = 5, reference: dict | None = None) -> str:
@@ -326,7 +330,7 @@ def report_markdown(budget: dict, *, seeds: int = 5, reference: dict | None = No
     a, b = budget["rows"]
     metric = budget["metric"]
     out = [f"### {metric.upper()}: sources of a cell's spread and of the paired difference {b} - {a}\n",
-           f"Standard deviations in mm over each source's replicates, scored on the {budget['all_scenes']}-scene "
+           f"Standard deviations in {_unit(metric)} over each source's replicates, scored on the {budget['all_scenes']}-scene "
            "test set; 95 % chi-square intervals; share: of the summed training variance of the difference, "
            "bootstrap interval.\n",
            f"| source | replicates | sd {a} | sd {b} | sd {b} - {a} [95 %] | share of the difference's variance | bit-identical |",
@@ -339,10 +343,10 @@ def report_markdown(budget: dict, *, seeds: int = 5, reference: dict | None = No
                    f"{'yes' if v['bit_identical'] else 'no'} |")
     sizes = sorted({J for v in budget["sources"].values() for J in v["by_test_size"]})
     if sizes:
-        out += ["", f"Training noise of the difference {b} - {a} against the test set's size (sd in mm of the "
+        out += ["", f"Training noise of the difference {b} - {a} against the test set's size (sd in {_unit(metric)} of the "
                 "J-scene mean, averaged over random kind-balanced subsets; summed over the training sources), and "
                 f"the smallest difference {seeds} paired seeds would detect (two-sided 5 %, 80 % power):\n",
-                "| test scenes | sd " + f"{a} | sd {b} | sd {b} - {a} | detectable with {seeds} seeds (mm) |",
+                "| test scenes | sd " + f"{a} | sd {b} | sd {b} - {a} | detectable with {seeds} seeds ({_unit(metric)}) |",
                 "|---:|---:|---:|---:|---:|"]
         for J in [*sizes, None]:
             tot = summed_training_variance(budget, J)
@@ -350,10 +354,11 @@ def report_markdown(budget: dict, *, seeds: int = 5, reference: dict | None = No
             out.append(f"| {J or budget['all_scenes']} | {_mm(tot[a])} | {_mm(tot[b])} | {_mm(tot['difference'])} | "
                        f"{'-' if det is None else f'{1000 * det:.0f}'} |")
     s = budget["scenes"]
-    out += ["", f"Scene sampling (the base cells): per-scene sd {1000 * math.sqrt(s['per_scene_var']['a']):.0f} mm "
-            f"({a}), {1000 * math.sqrt(s['per_scene_var']['b']):.0f} mm ({b}), of the per-scene difference "
-            f"{1000 * math.sqrt(s['per_scene_var']['difference']):.0f} mm; as the sd of a J-scene mean "
-            f"(sd / sqrt(J)): " + ", ".join(f"J = {J}: {1000 * math.sqrt(s['per_scene_var']['difference'] / J):.0f} mm"
+    u = _unit(metric)
+    out += ["", f"Scene sampling (the base cells): per-scene sd {_mm(s['per_scene_var']['a'])} {u} "
+            f"({a}), {_mm(s['per_scene_var']['b'])} {u} ({b}), of the per-scene difference "
+            f"{_mm(s['per_scene_var']['difference'])} {u}; as the sd of a J-scene mean "
+            f"(sd / sqrt(J)): " + ", ".join(f"J = {J}: {_mm(s['per_scene_var']['difference'] / J)} {u}"
                                             for J in (4, s['scenes'])) + "."]
     if reference:
         out += ["", f"The committed study ({reference['n']} seeds, every source moved, {reference['scenes']} test "
