@@ -4,13 +4,15 @@ Order (as the reference): horizontal flip (p 0.5), rotation uniform in [-5, 5] d
 nearest-neighbour sampling (depth must not be interpolated across edges), colour jitter
 (brightness 0.5, contrast 0.3, saturation 0.4, hue 0.1), then on the sparse depth only:
 multiplicative Gaussian noise N(1, 0.05) with p 0.15 and free-form hole masks with p 0.2.
+
+OpenCV is imported by the functions that use it: the configs import AugmentConfig, and the
+model's programs run where OpenCV is not installed (experiments/device/).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-import cv2
 import numpy as np
 
 
@@ -33,6 +35,7 @@ def _gray(rgb):
 
 def color_jitter(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig = AugmentConfig()):
     """(H,W,3) float32 in [0,1] -> jittered, clipped to [0,1]. Factors drawn as torchvision does."""
+    import cv2
     b = rng.uniform(1 - cfg.brightness, 1 + cfg.brightness)
     c = rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)
     s = rng.uniform(1 - cfg.saturation, 1 + cfg.saturation)
@@ -48,6 +51,7 @@ def color_jitter(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig =
 
 def free_form_mask(height: int, width: int, rng: np.random.Generator) -> np.ndarray:
     """(H,W) bool mask of random brush strokes (free-form holes), sized relative to the image."""
+    import cv2
     mask = np.zeros((height, width), np.uint8)
     scale = max(height, width) / 640.0
     for _ in range(int(rng.integers(1, 6))):
@@ -62,6 +66,7 @@ def free_form_mask(height: int, width: int, rng: np.random.Generator) -> np.ndar
 
 
 def _rotate(img, angle_deg, interp):
+    import cv2
     h, w = img.shape[:2]
     M = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), angle_deg, 1.0)
     return cv2.warpAffine(img, M, (w, h), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
@@ -74,6 +79,7 @@ def augment(rgb: np.ndarray, sparse: np.ndarray, gt: np.ndarray, K: np.ndarray,
     rgb (H,W,3) float32 [0,1]; sparse, gt (H,W) float32 metres; K (4,) fx, fy, cx, cy.
     Returns (rgb, sparse, gt, K) of the same shapes; a flip mirrors cx.
     """
+    import cv2
     h, w = sparse.shape
     K = np.array(K, np.float64)
     if rng.random() < cfg.flip_p:

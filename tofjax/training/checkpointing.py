@@ -13,7 +13,6 @@ import json
 import os
 from typing import Any
 
-import grain
 import jax
 import ml_collections
 import orbax.checkpoint as ocp
@@ -45,6 +44,14 @@ ADDED_FIELDS = {"data.max_unreadable": 0, "fast_compile": False, "seed_sources.i
 # carried copies in data. and loss.; tofjax wrote them equal to the model's).
 REMOVED_FIELDS = ("data.max_depth", "loss.max_depth")
 
+
+
+def _grain():
+    """grain, imported when a checkpoint is written or read: the train step and the model need
+    no data loader (experiments/device/ runs them where grain is not installed)."""
+    import grain
+
+    return grain
 
 
 def checkpoint_dir(workdir: str) -> str:
@@ -81,7 +88,7 @@ def make_manager(workdir: str, keep: int = 3, keep_best: int = 1, read_only: boo
         multiprocessing_options=multiprocessing)
     handlers = {
         "state": ocp.StandardCheckpointHandler(),
-        "dataset": grain.checkpoint.CheckpointHandler(),
+        "dataset": _grain().checkpoint.CheckpointHandler(),
         "config": ocp.JsonCheckpointHandler(),
     }
     manager = ocp.CheckpointManager(checkpoint_dir(workdir), options=options, item_names=ITEMS,
@@ -113,7 +120,7 @@ def save(manager: ocp.CheckpointManager, step: int, state: Any, data_iterator: A
     """
     items = {"state": ocp.args.StandardSave(state), "config": ocp.args.JsonSave(_config_json(config))}
     if data_iterator is not None:
-        items["dataset"] = grain.checkpoint.CheckpointSave(data_iterator)
+        items["dataset"] = _grain().checkpoint.CheckpointSave(data_iterator)
     previous = manager.latest_step()
     try:
         manager.save(int(step), args=ocp.args.Composite(**items), metrics=metrics, force=True)
@@ -361,7 +368,7 @@ def restore(manager: ocp.CheckpointManager, step: int | None, target_state: Any,
     # One written by another number of processes has no file for this process: the caller
     # positions the data from the step instead (the data order does not depend on the count).
     if data_iterator is not None and has_data_position(where):
-        items["dataset"] = grain.checkpoint.CheckpointRestore(data_iterator)
+        items["dataset"] = _grain().checkpoint.CheckpointRestore(data_iterator)
     try:
         restored = manager.restore(step, args=ocp.args.Composite(**items))
     except Exception as e:
