@@ -88,20 +88,20 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
 
     # Two local workers (submitit) share a fresh workdir: every cell runs exactly once, in one of
     # them, and the tables are the one-process run's.
+    # (Row A only: two cells are enough for two workers, and each cell is a training run.)
     shared = tmp_path / "two_workers"
-    two = _sweep(shared, tiny_dataset, cache, "--config.launcher=local", "--config.workers=2")
+    two = _sweep(shared, tiny_dataset, cache, "--config.rows=A", "--config.launcher=local", "--config.workers=2")
     assert two.returncode == 0, two.stderr[-3000:]
     assert "2 local worker(s) started" in two.stdout
-    for row in ("A", "B"):
-        for seed in (0, 1):
-            cell = shared / row / f"seed_{seed}"
-            assert len(json.loads((cell / "sweep_train_time.json").read_text())["provenance"]) == 1
-            assert not (cell / "cell.lock").exists()
+    for seed in (0, 1):
+        cell = shared / "A" / f"seed_{seed}"
+        assert len(json.loads((cell / "sweep_train_time.json").read_text())["provenance"]) == 1
+        assert not (cell / "cell.lock").exists()
     logs = "".join(p.read_text() for p in (shared / "_workers").glob("*_log.out"))
-    assert sum(line.count(": trained ") for line in logs.splitlines()) == 4  # each cell trained once
+    assert sum(line.count(": trained ") for line in logs.splitlines()) == 2  # each cell trained once
     with open(shared / "results.json") as f:
         shared_results = json.load(f)
-    assert [r["protocols"] for r in shared_results["rows"]] == [r["protocols"] for r in results["rows"]]
+    assert [r["protocols"] for r in shared_results["rows"]] == [r["protocols"] for r in results["rows"] if r["row"] == "A"]
 
     # One local worker of two processes (jax.distributed, gloo on 127.0.0.1) trains and scores each
     # cell together, the batch split over both: the cell says so, and scores as one process did.
