@@ -293,6 +293,9 @@ def check_seed_design(config) -> None:
                           "the first seed's data; train one seed at a time")
     if vary != "all" and int(config.get("fixed_seed", 0)) < 0:
         raise ConfigError(f"config.fixed_seed={config.fixed_seed}: a seed >= 0")
+    if config.get("per_sample_scores", False) and worker_processes(config) > 1:
+        raise ConfigError("config.per_sample_scores: per-record scores need one process per worker "
+                          "(config.processes_per_worker = 1)")
 
 
 def run_sweep(config: ml_collections.ConfigDict, workdir: str, *, say: Callable[[str], None] | None = None,
