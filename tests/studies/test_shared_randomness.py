@@ -125,3 +125,27 @@ def test_a_source_held_fixed_gives_the_same_batches(tiny_dataset):
     config.per_sample_scores, config.processes_per_worker = True, 2
     with pytest.raises(ConfigError, match="per-record scores need one process per worker"):
         check_seed_design(config)
+
+
+def test_the_step_keys_reach_nothing_at_drop_path_rate_0():
+    """The per-step keys feed drop-path alone: at the sweep's drop_path_rate 0 no random draw is
+    left in the training forward pass, so the step_keys source has no variance to budget (and
+    at a rate above 0 the draws are there)."""
+    from tofjax.models.toformer import dummy_batch
+
+    def random_ops(rate):
+        cfg = cell_config(_sweep_config(), "F", 0)
+        cfg.model.drop_path_rate = rate
+        model = toformer.build_model(cfg)
+        batch = dummy_batch(cfg, 2)
+        variables = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), batch, train=False))
+
+        def forward(v, key):
+            return model.apply(v, batch, train=True, mutable=["batch_stats"], rngs={"dropout": key})[0]["pred"]
+
+        text = str(jax.make_jaxpr(forward)(variables, jax.random.PRNGKey(1)))
+        return sum(text.count(op) for op in ("random_bits", "threefry2x32", "random_wrap"))
+
+    assert _sweep_config().train.model.drop_path_rate == 0.0
+    assert random_ops(0.0) == 0
+    assert random_ops(0.1) > 0
