@@ -62,15 +62,6 @@ def _median_seconds(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def _memory(compiled) -> dict:
-    m = compiled.memory_analysis()
-    if m is None:
-        return {}
-    out = {k: int(getattr(m, f"{k}_size_in_bytes", 0) or 0) for k in ("argument", "output", "temp", "alias")}
-    out["peak_estimate"] = out["argument"] + out["output"] + out["temp"] - out["alias"]
-    return out
-
-
 def _is_out_of_memory(e: Exception) -> bool:
     text = f"{type(e).__name__} {e}"
     return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower() or "OOM" in text
@@ -141,6 +132,7 @@ def train_step(size, batches, dtypes, repeats: int, budget: Budget) -> list[dict
     import jax.numpy as jnp
 
     from tofjax import parallel
+    from tofjax.export.platforms import compiled_memory
     from tofjax.models.toformer import build_model, dummy_batch
     from tofjax.training import train
 
@@ -165,7 +157,7 @@ def train_step(size, batches, dtypes, repeats: int, budget: Budget) -> list[dict
                 t = time.perf_counter()
                 compiled = step.lower(state, batch, weights, key).compile()
                 row["compile_s"] = round(time.perf_counter() - t, 1)
-                row["memory"] = _memory(compiled)
+                row["memory"] = compiled_memory(compiled)
                 state, m = compiled(state, batch, weights, key)  # the first run allocates
                 jax.block_until_ready(m)
 

@@ -148,3 +148,16 @@ def export_all(jitted, args: Sequence, platforms: Sequence[str] = PLATFORMS) -> 
 def abstract_bytes(tree) -> int:
     """Bytes of a tree of arrays or ShapeDtypeStructs."""
     return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree)))
+
+
+def compiled_memory(compiled) -> dict:
+    """Bytes of a compiled program's buffers (XLA's memory analysis of this backend): arguments,
+    outputs, temporaries (activations kept for the backward pass and scratch), aliased (donated
+    arguments reused as outputs), and their peak estimate arguments + outputs + temporaries -
+    aliased. Empty where the backend gives no analysis."""
+    m = compiled.memory_analysis()
+    if m is None:
+        return {}
+    out = {k: int(getattr(m, f"{k}_size_in_bytes", 0) or 0) for k in ("argument", "output", "temp", "alias")}
+    out["peak_estimate"] = out["argument"] + out["output"] + out["temp"] - out["alias"]
+    return out
