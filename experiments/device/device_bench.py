@@ -43,10 +43,11 @@ def find_fixture(folder: str | None) -> str | None:
     return None
 
 
-def _config(height: int, width: int, batch: int, dtype: str):
+def _config(height: int, width: int, batch: int, dtype: str, fast_compile: bool = False):
     from tofjax.configs import laser_tof
 
     c = laser_tof.get_config()
+    c.fast_compile = fast_compile  # (--tiny on a CPU: XLA:CPU's quicker compile, tofjax.cpu_flags)
     c.data.height, c.data.width, c.data.num_points = height, width, 2000 if height >= 240 else 128
     c.batch_size = batch
     c.model.compute_dtype = dtype
@@ -127,7 +128,7 @@ def inference_latency(sizes, dtypes, repeats: int, budget: Budget) -> list[dict]
     return rows
 
 
-def train_step(size, batches, dtypes, repeats: int, budget: Budget) -> list[dict]:
+def train_step(size, batches, dtypes, repeats: int, budget: Budget, fast_compile: bool = False) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
@@ -146,7 +147,7 @@ def train_step(size, batches, dtypes, repeats: int, budget: Budget) -> list[dict
                 rows.append({"what": "train", "size": f"{h}x{w}", "dtype": dtype, "batch": batch_size,
                              "status": "skipped: time"})
                 break
-            cfg = _config(h, w, batch_size, dtype)
+            cfg = _config(h, w, batch_size, dtype, fast_compile)
             model = build_model(cfg)
             state = train.train_state_from_variables(variables, cfg, model, 40)
             batch = parallel.shard_batch(dummy_batch(cfg, batch_size), mesh)
@@ -208,7 +209,8 @@ def main(argv=None) -> int:
     dtypes = ("float32", "bfloat16")
     if a.tiny:
         result["rows"] += inference_latency([(48, 64)], dtypes, 3, budget)
-        result["rows"] += train_step((48, 64), (1,), ("float32",), 2, budget)  # (bfloat16: the same code)
+        result["rows"] += train_step((48, 64), (1,), ("float32",), 2, budget,  # (bfloat16: the same code)
+                                     fast_compile=jax.default_backend() == "cpu")
     else:
         result["rows"] += inference_latency([(240, 320), (480, 640)], dtypes, 20, budget)
         result["rows"] += train_step((480, 640), (12, 8, 4, 2, 1), dtypes, 5, budget)
