@@ -107,6 +107,10 @@ def test_a_budget_sweep_config_errors_are_one_line():
     config.vary, config.seeds_in_parallel = "init", 2
     with pytest.raises(ConfigError, match="seeds side by side share"):
         check_seed_design(config)
+    config.vary, config.seeds_in_parallel = "all", 1
+    config.per_sample_scores, config.processes_per_worker = True, 2
+    with pytest.raises(ConfigError, match="per-record scores need one process per worker"):
+        check_seed_design(config)
 
 
 def test_a_source_held_fixed_gives_the_same_batches(tiny_dataset):
@@ -121,10 +125,6 @@ def test_a_source_held_fixed_gives_the_same_batches(tiny_dataset):
     config.vary = "data_order"
     a, b = (iter(make_train_loader(cell_config(config, "A", s))) for s in (1, 2))
     assert not all(all(np.array_equal(x[k], y[k]) for k in x) for x, y in ((next(a), next(b)) for _ in range(3)))
-    config.vary, config.seeds_in_parallel = "all", 1
-    config.per_sample_scores, config.processes_per_worker = True, 2
-    with pytest.raises(ConfigError, match="per-record scores need one process per worker"):
-        check_seed_design(config)
 
 
 def test_the_step_keys_reach_nothing_at_drop_path_rate_0():
