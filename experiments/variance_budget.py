@@ -40,13 +40,10 @@ TEST_SET = dict(sequences=42, frames=12, height=48, width=64, seed=1, test_seque
 
 
 def make_data(root: str) -> tuple[str, str]:
-    from ml_collections import config_flags  # noqa: F401  (ml_collections present)
+    import importlib.util
 
     from tofjax.data.synthetic_dataset import DatasetSpec, write_dataset
     from tofjax.studies.sweep import parse_list
-
-    sys.path.insert(0, os.path.dirname(SWEEP_CONFIG))
-    import importlib.util
 
     spec = importlib.util.spec_from_file_location("ablation_sweep", SWEEP_CONFIG)
     module = importlib.util.module_from_spec(spec)
