@@ -57,11 +57,17 @@ def make_data(root: str) -> tuple[str, str]:
     return train, test
 
 
-def plan(sources: list[str], replicates: int, floor: int) -> list[tuple[str, int]]:
-    """(vary, seed) in run order: the base cell, the floor, then replicate r of every source."""
+def plan(sources: list[str], replicates: int, floor: int, all_seeds: int = 0) -> list[tuple[str, int]]:
+    """(vary, seed) in run order: the base cell, the floor, replicate 1 of every source, then seeds
+    1..all_seeds of `vary=all` (every source moved, as the committed study; the base cell is its
+    seed 0), then replicates 2.. of every source."""
     steps = [("none", 0)] + [("none", s) for s in range(1, floor + 1)]
     for r in range(1, replicates):
         steps += [(source, r) for source in sources]
+        if r == 1:
+            steps += [("all", s) for s in range(1, all_seeds + 1)]
+    if replicates < 2:
+        steps += [("all", s) for s in range(1, all_seeds + 1)]
     return steps
 
 
@@ -154,6 +160,8 @@ def main(argv=None) -> int:
     p.add_argument("--sources", default="init,data_order,augmentation")
     p.add_argument("--replicates", type=int, default=5, help="per source, the shared base cell included")
     p.add_argument("--floor", type=int, default=1, help="extra replicates of the base cell")
+    p.add_argument("--all_seeds", type=int, default=4,
+                   help="seeds 1..N of vary=all (the lever study's cells; the base cell is seed 0)")
     p.add_argument("--stop_after_minutes", type=float, default=0.0, help="start no step after this (0: no limit)")
     a = p.parse_args(argv)
     if a.what == "export":
@@ -165,13 +173,19 @@ def main(argv=None) -> int:
     t0 = time.time()
     train, test = make_data(a.root)
     sources = [s for s in a.sources.split(",") if s]
-    steps = plan(sources, a.replicates, a.floor)
+    steps = plan(sources, a.replicates, a.floor, a.all_seeds)
     for i, (vary, seed) in enumerate(steps, 1):
         if a.stop_after_minutes and time.time() - t0 > 60 * a.stop_after_minutes:
             print(f"stopping before step {i}/{len(steps)} ({vary} seed {seed}): --stop_after_minutes", flush=True)
             break
-        print(f"[{i}/{len(steps)}] vary={vary} seed={seed}", flush=True)
-        proc = subprocess.run(sweep_command(a.root, vary, seed, a.rows, train, test), cwd=REPO)
+        # A fresh checkout has the committed records, not the sweep's workdirs: train only the rest.
+        rows = [row for row in a.rows.split(",")
+                if not os.path.exists(os.path.join(a.results, "cells", vary, row, f"seed_{seed}.json"))]
+        if not rows:
+            print(f"[{i}/{len(steps)}] vary={vary} seed={seed}: committed records, skipped", flush=True)
+            continue
+        print(f"[{i}/{len(steps)}] vary={vary} seed={seed} rows {','.join(rows)}", flush=True)
+        proc = subprocess.run(sweep_command(a.root, vary, seed, ",".join(rows), train, test), cwd=REPO)
         if proc.returncode != 0:
             print(f"tofjax sweep exited {proc.returncode} at vary={vary} seed={seed}", file=sys.stderr)
             return proc.returncode

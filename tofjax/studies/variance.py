@@ -50,6 +50,7 @@ from tofjax.studies import paired
 
 TRAINING_SOURCES = SEED_SOURCES
 FLOOR = "none"  # vary=none: every source at the fixed seed
+ALL = "all"  # vary=all: every source at the cell's seed (the committed study's design)
 KEPT_METRICS = ("rmse", "mae", "rel")
 RECORD_FILE = "cell_record.json"
 
@@ -107,7 +108,7 @@ def export_cells(sweep_root: str, out_dir: str, protocol: str = "tof_visual") ->
         seed_dir = os.path.dirname(path)
         row_dir = os.path.dirname(seed_dir)
         source = os.path.basename(os.path.dirname(row_dir))
-        if source not in (*TRAINING_SOURCES, FLOOR):
+        if source not in (*TRAINING_SOURCES, FLOOR, ALL):
             continue
         with open(path, encoding="utf-8") as f:
             record = cell_record(json.load(f), source, protocol)
