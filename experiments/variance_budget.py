@@ -6,6 +6,7 @@ at a time, every cell scored record by record on 40 unseen test scenes.
         [--sources init,data_order,augmentation] [--floor 1] [--stop_after_minutes 150]
     python experiments/variance_budget.py export   # cells -> experiments/results/variance_budget/cells
     python experiments/variance_budget.py report   # -> experiments/results/variance_budget/budget.{md,json,png}
+    python experiments/variance_budget.py levers   # -> experiments/results/ablation_levers/{tables.md,study.*}
 
 `run` writes the two datasets if missing (the sweep's own training data, make_data of
 experiments/configs/sweeps/ablation.py, and a test set of 40 scenes drawn with another seed),
@@ -151,11 +152,54 @@ def write_report(root: str, results: str, rows=("A", "F")) -> None:
     print(f"wrote {results}/budget.md (+ .json, .png)")
 
 
+LEVERS = os.path.join(REPO, "experiments", "results", "ablation_levers")
+
+
+def write_levers(root: str, results: str, out: str, reference: str = "A", effect: float = 0.05) -> None:
+    """The lever study (tofjax/studies/levers.py): every row with vary=all cells against the
+    reference row, at the design the budget's cells chose; tables.md / study.json / study.png."""
+    import json
+
+    from tofjax.studies import levers, variance
+
+    records = variance.load_records(results)
+    scenes = variance.split_scenes(os.path.join(root, "data", "test_large"), "test")
+    budget_only = [r for r in records if r["source"] != variance.ALL]
+    budgets = {w: variance.variance_budget(variance.with_weights(budget_only, w), scenes, metric="rmse")
+               for w in levers.WEIGHTS}
+    chosen = levers.choose_design(budgets)
+    with open(COMMITTED, encoding="utf-8") as f:
+        study = json.load(f)
+    committed = {r["row"]: r["diff_to_reference"]["tof_visual"]["rmse"] for r in study["rows"]
+                 if r.get("diff_to_reference")}
+    rows = sorted({r["row"] for r in records if r["source"] == variance.ALL} - {reference},
+                  key=lambda row: [x["row"] for x in study["rows"]].index(row))
+    comparisons = levers.claims([levers.compare(records, scenes, reference=reference, row=row, chosen=chosen,
+                                                expected=committed.get(row, {}).get("expected"))
+                                 for row in rows])
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "study.json"), "w", encoding="utf-8") as f:
+        json.dump({"chosen": chosen, "reference": reference, "comparisons": comparisons,
+                   "seeds_for": {c["row"]: levers.seeds_for(effect, c) for c in comparisons},
+                   "committed": {row: committed[row] for row in rows if row in committed},
+                   "cells": sorted(f"{r['source']}/{r['row']}/seed_{r['seed']}" for r in records)}, f, indent=1)
+    text = ["# The lever study's tables (written by experiments/variance_budget.py levers)\n",
+            "Chosen on the budget's cells: " + ", ".join(
+                f"{w} weights: summed training sd of F - A {1000 * v:.0f} mm" for w, v in chosen["why"].items())
+            + f" -> **{chosen['weights']}** weights, the whole test set.\n",
+            levers.report_markdown(comparisons, committed, chosen=chosen, effect=effect)]
+    with open(os.path.join(out, "tables.md"), "w", encoding="utf-8") as f:
+        f.write("\n".join(text))
+    levers.save_figure(comparisons, committed, os.path.join(out, "study.png"))
+    print(f"wrote {out}/tables.md (+ study.json, study.png)")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=("run", "export", "report"))
+    p.add_argument("what", choices=("run", "export", "report", "levers"))
     p.add_argument("--root", default=os.path.join(REPO, "runs", "variance"))
     p.add_argument("--results", default=RESULTS)
+    p.add_argument("--levers", default=LEVERS, help="where `levers` writes the lever study's tables")
     p.add_argument("--rows", default="A,F")
     p.add_argument("--sources", default="init,data_order,augmentation")
     p.add_argument("--replicates", type=int, default=5, help="per source, the shared base cell included")
@@ -169,6 +213,10 @@ def main(argv=None) -> int:
         return 0
     if a.what == "report":
         write_report(a.root, a.results)
+        return 0
+    if a.what == "levers":
+        make_data(a.root)  # (the test set's scene names; written again where missing, bit for bit)
+        write_levers(a.root, a.results, a.levers)
         return 0
     t0 = time.time()
     train, test = make_data(a.root)

@@ -1,0 +1,224 @@
+"""The ablation comparisons again, at the committed study's budget, with the variance levers the
+budget chose (issue 31, item 4; tofjax/studies/variance.py measures the budget).
+
+The cells are those of the committed study's design: every source of randomness at the cell's
+seed (`vary=all`), 5 seeds of 320 steps at 48x64 per row, the reference row A paired with each
+other row by seed. Seed 0 of a row is the budget's base cell (vary=none at seed 0 is the same run:
+every source at 0). What changes is what is measured, never the training:
+
+- the test set: every cell is scored record by record on 40 unseen scenes (10 of each kind) in
+  place of the sweep's 4;
+- the weights: every run also keeps a moving average of its weights (decay config.ema_decay, its
+  BatchNorm statistics averaged alike), scored beside the trained weights from the same run;
+- the statistic: beside the paired t over seeds (scenes held fixed, as the committed study's),
+  a two-level bootstrap over seeds and scenes together, for a claim about new scenes too.
+
+Each design is a (weights, test scenes) pair. Its paired spread is the sd of the per-seed
+differences; for fewer scenes than the test set has, the variance is averaged over random
+kind-balanced subsets (variance.balanced_subsets, as the sweep deals its test split), i.e. the
+spread a study with that test set would expect. The smallest detectable difference is
+paired.detectable_difference at that spread (two-sided 5 %, 80 % power).
+
+Which design the new study reports as its result is chosen on the budget's cells alone
+(`choose_design`), never on these cells' test scores.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from tofjax.errors import DataError
+from tofjax.studies import paired, variance
+
+WEIGHTS = ("model", "ema")
+
+
+def seed_cells(records: Sequence[dict], row: str) -> dict[int, dict]:
+    """{seed: record} of a row under vary=all, the base cell (vary=none, seed 0) as seed 0."""
+    out = {r["seed"]: r for r in records if r["source"] == variance.ALL and r["row"] == row}
+    base = [r for r in records if r["source"] == variance.FLOOR and r["seed"] == 0 and r["row"] == row]
+    if base:
+        out.setdefault(0, base[0])
+    return dict(sorted(out.items()))
+
+
+def _score(record: dict, weights: str, metric: str) -> float:
+    return float(variance.with_weights([record], weights)[0]["test"][metric])
+
+
+def _per_scene(record: dict, weights: str, metric: str, scenes: Sequence[str]) -> dict[str, float]:
+    return variance.scene_means(variance.with_weights([record], weights)[0]["test_per_record"][metric], scenes)
+
+
+def design_spread(ref: Sequence[dict], other: Sequence[dict], scenes: Sequence[str], *, weights: str,
+                  test_size: int | None, metric: str = "rmse", subsets: int = 400, seed: int = 0) -> dict:
+    """The paired difference other - ref over seeds under one design (module docstring).
+
+    ref/other: the two rows' records, seed for seed. test_size None: the whole test set (the
+    cells' own split scores, and paired.paired_difference of them); an int: the expected variance
+    over random kind-balanced subsets of that many scenes. Returns {"weights", "scenes", "n",
+    "mean", "sd", "ci_half_width", "detectable"} in the metric's units (metres for RMSE)."""
+    n = len(ref)
+    if n != len(other) or n < 2:
+        raise DataError(f"design_spread: need the same >= 2 seeds in both rows, have {n} and {len(other)}")
+    all_scenes = sorted(set(scenes))
+    if test_size is None or test_size >= len(all_scenes):
+        stats = paired.paired_difference([_score(r, weights, metric) for r in other],
+                                         [_score(r, weights, metric) for r in ref])
+        mean, var = stats["mean"], stats["std"] ** 2
+        size = len(all_scenes)
+    else:
+        rng = np.random.default_rng(seed)
+        tables = [(_per_scene(a, weights, metric, scenes), _per_scene(b, weights, metric, scenes))
+                  for a, b in zip(ref, other)]
+        means, variances = [], []
+        for sub in variance.balanced_subsets(scenes, test_size, subsets, rng):
+            d = [np.mean([tb[s] - ta[s] for s in sub]) for ta, tb in tables]
+            means.append(np.mean(d))
+            variances.append(np.var(d, ddof=1))
+        mean, var, size = float(np.mean(means)), float(np.mean(variances)), test_size
+    sd = math.sqrt(var)
+    from scipy import stats as scipy_stats
+
+    half = float(scipy_stats.t.ppf(1 - paired.ALPHA / 2, n - 1) * sd / math.sqrt(n))
+    return {"weights": weights, "scenes": size, "n": n, "mean": mean, "sd": sd, "ci_half_width": half,
+            "detectable": paired.detectable_difference(sd, n) if sd > 0 else None}
+
+
+def choose_design(budget_by_weights: dict[str, dict]) -> dict:
+    """The design the lever study reports, from the variance budget's own cells: the weights whose
+    summed training variance of the paired difference (whole test set) is smaller, and the whole
+    test set (scoring is cheap next to training). budget_by_weights: {weights: variance_budget}.
+    Returns {"weights", "test_size": None, "why": {weights: summed sd of the difference}}."""
+    summed = {w: variance.summed_training_variance(b)["difference"] for w, b in budget_by_weights.items()}
+    if not summed:
+        raise DataError("choose_design: no variance budget to choose from")
+    chosen = min(summed, key=lambda w: summed[w])
+    return {"weights": chosen, "test_size": None, "why": {w: math.sqrt(max(v, 0.0)) for w, v in summed.items()}}
+
+
+def compare(records: Sequence[dict], scenes: Sequence[str], *, reference: str, row: str, chosen: dict,
+            expected: str | None = None, metric: str = "rmse", test_sizes: Sequence[int] = (4,),
+            bootstrap: int = 4000) -> dict:
+    """One comparison row - reference at every design, and its claim at the chosen one.
+
+    Returns {"row", "reference", "seeds", "designs": [design_spread...], "chosen": {paired
+    statistics (paired.paired_difference) at the chosen design, "two_level": the seeds-and-scenes
+    bootstrap, "expected"}, "train_seconds": mean per cell}."""
+    a, b = seed_cells(records, reference), seed_cells(records, row)
+    seeds = sorted(set(a) & set(b))
+    if len(seeds) < 2:
+        raise DataError(f"{row} - {reference}: {len(seeds)} common seed(s) under vary=all; need 2 or more")
+    ref, other = [a[s] for s in seeds], [b[s] for s in seeds]
+    designs = [design_spread(ref, other, scenes, weights=w, test_size=J, metric=metric)
+               for w in WEIGHTS for J in (*test_sizes, None)]
+    w = chosen["weights"]
+    stats = paired.paired_difference([_score(r, w, metric) for r in other], [_score(r, w, metric) for r in ref])
+    two_level = variance.two_level_bootstrap([_per_scene(r, w, metric, scenes) for r in ref],
+                                             [_per_scene(r, w, metric, scenes) for r in other], bootstrap=bootstrap)
+    seconds = [r["train_seconds"] for r in (*ref, *other) if r.get("train_seconds")]
+    return {"row": row, "reference": reference, "seeds": seeds, "metric": metric, "designs": designs,
+            "chosen": {**stats, "weights": w, "two_level": two_level, "expected": expected},
+            "train_seconds": float(np.mean(seconds)) if seconds else None}
+
+
+def claims(comparisons: Sequence[dict]) -> list[dict]:
+    """Holm over the family of comparisons at the chosen design; each gains "p_holm" and
+    "verdict" (paired.verdict against the expected direction, where one is given)."""
+    holm = paired.holm([c["chosen"]["p_t"] for c in comparisons])
+    out = []
+    for c, p in zip(comparisons, holm):
+        ch = c["chosen"]
+        out.append({**c, "p_holm": p, "verdict": paired.verdict(ch, p, ch.get("expected"))})
+    return out
+
+
+def seeds_for(effect: float, comparison: dict) -> dict:
+    """Seeds per row that detect `effect` (metres) at the chosen design's spread, and their cost:
+    two rows' cells of the comparison's mean training time, in CPU-hours of this machine."""
+    sd = comparison["chosen"]["std"]
+    n = paired.seeds_needed(effect, sd) if sd else None
+    sec = comparison.get("train_seconds")
+    return {"effect": effect, "seeds": n,
+            "cpu_hours": None if n is None or sec is None else 2 * n * sec / 3600.0}
+
+
+def _mm(x: float | None) -> str:
+    return "-" if x is None else f"{1000 * x:.0f}"
+
+
+def report_markdown(comparisons: Sequence[dict], committed: dict[str, dict], *, chosen: dict,
+                    effect: float = 0.05) -> str:
+    """The study's tables: per comparison, the committed study's detectable difference and CI width
+    (before) beside every design of the new cells (after), then the claims at the chosen design.
+    committed: {row: the committed study's diff_to_reference[protocol][metric]}."""
+    out = ["## Before and after, at the same budget (5 seeds of 320 steps per row)\n",
+           "Paired RMSE differences row - A under ToF&Visual, in mm. *Before*: the committed study "
+           "(4 test scenes, trained weights). *After*: the same training design on the new cells, each "
+           "(weights, test set) design; 4-scene figures are averaged over random kind-balanced 4-scene "
+           "subsets of the 40. CI width = the 95 % interval's full width, t(0.975, n-1) x 2 sd / sqrt(n); "
+           "detectable = two-sided 5 %, 80 % power.\n",
+           "| comparison | design | seeds | test scenes | sd of differences | CI width | detectable |",
+           "|---|---|---|---|---|---|---|"]
+    for c in comparisons:
+        name = f"{c['row']} - {c['reference']}"
+        old = committed.get(c["row"])
+        if old is not None:
+            width = old["ci95"][1] - old["ci95"][0]
+            out.append(f"| {name} | before: committed study, model | {old['n']} | 4 | {_mm(old['std'])} | "
+                       f"{_mm(width)} | {_mm(old['detectable'])} |")
+        for d in c["designs"]:
+            mark = " (chosen)" if d["weights"] == chosen["weights"] and d["scenes"] == max(
+                x["scenes"] for x in c["designs"]) else ""
+            out.append(f"| {name} | after: {d['weights']}{mark} | {d['n']} | {d['scenes']} | {_mm(d['sd'])} | "
+                       f"{_mm(2 * d['ci_half_width'])} | {_mm(d['detectable'])} |")
+    out += ["", "## What the paired statistics support, claim by claim\n",
+            f"At the chosen design ({chosen['weights']} weights, the whole test set). Paired t over seeds "
+            "(scenes held fixed) with Holm's adjustment over the family; the two-level bootstrap resamples "
+            "seeds and scenes together (an interval for new seeds *and* new scenes).\n",
+            "| comparison | expected (paper) | mean [95 % CI] (mm) | p (t) | Holm p | two-level [95 %] (mm) | "
+            "two-level p | verdict |",
+            "|---|---|---|---|---|---|---|---|"]
+    for c in comparisons:
+        ch = c["chosen"]
+        tl = ch["two_level"]
+        out.append(f"| {c['row']} - {c['reference']} | {ch.get('expected') or '-'} | {_mm(ch['mean'])} "
+                   f"[{_mm(ch['ci95'][0])}, {_mm(ch['ci95'][1])}] | {ch['p_t']:.2g} | {c['p_holm']:.2g} | "
+                   f"{_mm(tl['mean'])} [{_mm(tl['ci95'][0])}, {_mm(tl['ci95'][1])}] | {tl['p']:.2g} | "
+                   f"{c['verdict']} |")
+    out += ["", f"## Seeds that would detect a {_mm(effect)} mm difference\n",
+            "At the chosen design's observed spread (paired.seeds_needed); cost = both rows' cells at "
+            "the comparison's mean training time per cell on this machine (2 cores), training only.\n",
+            "| comparison | sd (mm) | seeds per row | CPU-hours |", "|---|---|---|---|"]
+    for c in comparisons:
+        s = seeds_for(effect, c)
+        out.append(f"| {c['row']} - {c['reference']} | {_mm(c['chosen']['std'])} | {s['seeds'] or '-'} | "
+                   f"{'-' if s['cpu_hours'] is None else format(s['cpu_hours'], '.1f')} |")
+    return "\n".join(out) + "\n"
+
+
+def save_figure(comparisons: Sequence[dict], committed: dict[str, dict], path: str) -> None:
+    """Bars: the detectable difference of each comparison, before and under every design."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.4))
+    width = 0.8 / (1 + len(comparisons[0]["designs"]))
+    for i, c in enumerate(comparisons):
+        bars = [("before (committed)", committed.get(c["row"], {}).get("detectable"))]
+        bars += [(f"{d['weights']}, {d['scenes']} scenes", d["detectable"]) for d in c["designs"]]
+        for j, (label, v) in enumerate(bars):
+            ax.bar(i + (j - len(bars) / 2) * width, 1000 * (v or 0), width, label=label if i == 0 else None,
+                   color=f"C{j}")
+    ax.axhline(50, color="k", lw=0.8, ls="--")
+    ax.set_xticks(range(len(comparisons)), [f"{c['row']} - {c['reference']}" for c in comparisons])
+    ax.set_ylabel("detectable RMSE difference (mm)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
