@@ -70,3 +70,29 @@ def test_jitter_and_holes():
     sparse = np.full((48, 64), 3.0, np.float32)
     _, s, _, _ = augment(rgb, sparse, sparse, K, np.random.default_rng(2), cfg)
     assert (s == 0).any() and 0.5 < np.std(s[s > 0]) / 0.05 / 3.0 < 2
+
+
+def test_color_jitter_is_the_plain_expression_bit_for_bit():
+    """The in-place colour jitter gives exactly the values of the plain torchvision-order formula
+    (brightness, contrast about the grey mean, saturation about the grey image, hue in HSV), so a
+    faster loader moves no trained number."""
+    import cv2
+
+    def plain(rgb, rng, cfg=AugmentConfig()):
+        b, c = rng.uniform(1 - cfg.brightness, 1 + cfg.brightness), rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)
+        s, h = rng.uniform(1 - cfg.saturation, 1 + cfg.saturation), rng.uniform(-cfg.hue, cfg.hue)
+        grey = np.array([0.299, 0.587, 0.114], np.float32)
+        out = np.clip(rgb * b, 0, 1)
+        out = np.clip((out @ grey).mean() + c * (out - (out @ grey).mean()), 0, 1)
+        g = (out @ grey)[..., None]
+        out = np.clip(g + s * (out - g), 0, 1).astype(np.float32)
+        hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV)
+        hsv[..., 0] = (hsv[..., 0] + 360.0 * h) % 360.0
+        return np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0, 1).astype(np.float32)
+
+    rgb = np.random.default_rng(5).random((48, 64, 3), dtype=np.float32)
+    rgb[:4] = 1.0  # saturated and black pixels: the clips bite
+    rgb[4:8] = 0.0
+    for seed in range(8):
+        got, want = color_jitter(rgb, np.random.default_rng(seed)), plain(rgb, np.random.default_rng(seed))
+        assert got.dtype == np.float32 and np.array_equal(got, want), seed

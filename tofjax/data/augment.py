@@ -40,13 +40,27 @@ def color_jitter(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig =
     c = rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)
     s = rng.uniform(1 - cfg.saturation, 1 + cfg.saturation)
     h = rng.uniform(-cfg.hue, cfg.hue)
-    out = np.clip(rgb * b, 0, 1)
-    out = np.clip(_gray(out).mean() + c * (out - _gray(out).mean()), 0, 1)
+    # In place, one pass per operation: at 640x480 this is the loader's largest cost per sample
+    # (bit for bit the values of the plain expression, clip(m + c (x - m), 0, 1) and so on).
+    out = rgb * b
+    np.clip(out, 0, 1, out=out)
+    mean = _gray(out).mean()
+    out -= mean
+    out *= c
+    out += mean
+    np.clip(out, 0, 1, out=out)
     g = _gray(out)[..., None]
-    out = np.clip(g + s * (out - g), 0, 1).astype(np.float32)
-    hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV)           # float32: H in [0, 360)
-    hsv[..., 0] = (hsv[..., 0] + 360.0 * h) % 360.0
-    return np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0, 1).astype(np.float32)
+    out -= g
+    out *= s
+    out += g
+    np.clip(out, 0, 1, out=out)
+    hsv = cv2.cvtColor(out.astype(np.float32, copy=False), cv2.COLOR_RGB2HSV)  # float32: H in [0, 360)
+    hue = hsv[..., 0]
+    hue += 360.0 * h
+    np.mod(hue, 360.0, out=hue)
+    out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    np.clip(out, 0, 1, out=out)
+    return out.astype(np.float32, copy=False)
 
 
 def free_form_mask(height: int, width: int, rng: np.random.Generator) -> np.ndarray:

@@ -233,7 +233,10 @@ class ProcessRecord:
                               np.random.default_rng([self.seed, record, 3]))
             sparse = combine_tof_visual(rec["tof"], vis)
         rng = np.random.default_rng([self.seed, record, epoch if self.train else 0])
-        rgb = rec["rgb"].astype(np.float32) / 255.0 if rec["rgb"].dtype == np.uint8 else rec["rgb"]
+        rgb = rec["rgb"]
+        if rgb.dtype == np.uint8:
+            rgb = rgb.astype(np.float32)
+            rgb /= 255.0  # (in place: one 640x480x3 float array fewer per sample)
         gt, K = rec["gt"], rec["K"]
         if self.train:
             rgb, sparse, gt, K = augment(rgb, sparse, gt, K, rng, self.augment_cfg)
