@@ -32,11 +32,54 @@ DEVICES_GB = (16, 80)
 
 def setting_memory(height: int, width: int, batch: int, remat: str, dtype: str, points: int) -> dict:
     import jax
+
+    from tofjax import parallel
+    from tofjax.export.platforms import abstract_bytes, compiled_memory
+    from tofjax.training import train
+
+    model, cfg, state, inputs, sw, key = setting_inputs(height, width, batch, remat, dtype, points)
+    mesh = parallel.make_mesh()
+    bsh, rep = parallel.batch_sharding(mesh), parallel.replicated(mesh)
+    inputs = {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=bsh) for k, v in inputs.items()}
+    args = (state, inputs, jax.ShapeDtypeStruct(sw.shape, sw.dtype, sharding=rep),
+            jax.ShapeDtypeStruct(key.shape, key.dtype, sharding=rep))
+    saved = saved_for_backward(model, cfg, state, inputs, args[2], args[3])
+    t = time.perf_counter()
+    compiled = train.make_train_step(model, cfg, 40, mesh).lower(*args).compile()
+    seconds = time.perf_counter() - t
+    mem = compiled_memory(compiled)
+    return {"size": f"{height}x{width}", "batch": batch, "remat": remat, "dtype": dtype, "points": points,
+            "params": abstract_bytes(state.params), "batch_stats": abstract_bytes(state.batch_stats),
+            "optimizer": abstract_bytes(state.opt_state), "input_batch": abstract_bytes(inputs),
+            "saved_for_backward": saved, "compiled": mem, "compile_s": round(seconds, 1),
+            "backend": jax.default_backend()}
+
+
+def saved_for_backward(model, cfg, state, inputs, scale_weights, dropout_key) -> int:
+    """Bytes of the activations the train step's gradient keeps for its backward pass: the
+    residuals of jax.vjp of the training loss (train.make_loss_fn), shapes only. This is the
+    program's own figure, the same on every platform (remat "blocks" keeps only the blocks'
+    inputs); the parameters it references are counted again, a few MB."""
+    import jax
+
+    from tofjax.export.platforms import abstract_bytes
+    from tofjax.training import train
+
+    def residuals(params, batch_stats, batch, sw, key):
+        loss_fn = train.make_loss_fn(batch_stats, batch, sw, key, model=model, loss_cfg=train.loss_settings(cfg))
+        return jax.vjp(loss_fn, params, has_aux=True)[1]
+
+    return abstract_bytes(jax.eval_shape(residuals, state.params, state.batch_stats, inputs, scale_weights,
+                                         dropout_key))
+
+
+def setting_inputs(height: int, width: int, batch: int, remat: str, dtype: str, points: int):
+    """(model, config, abstract state, abstract batch, scale weights, key) of one setting."""
+    import jax
     import jax.numpy as jnp
 
     from tofjax import parallel
     from tofjax.configs import laser_tof
-    from tofjax.export.platforms import abstract_bytes, compiled_memory
     from tofjax.models.toformer import build_model, dummy_batch
     from tofjax.training import train
 
@@ -47,27 +90,19 @@ def setting_memory(height: int, width: int, batch: int, remat: str, dtype: str, 
     model = build_model(cfg)
     mesh = parallel.make_mesh()
     state = train.abstract_train_state(cfg, model, 40, mesh)
-    bsh, rep = parallel.batch_sharding(mesh), parallel.replicated(mesh)
-    inputs = {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=bsh) for k, v in dummy_batch(cfg, batch).items()}
-    args = (state, inputs, jax.ShapeDtypeStruct((3,), jnp.float32, sharding=rep),
-            jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=rep))
-    t = time.perf_counter()
-    compiled = train.make_train_step(model, cfg, 40, mesh).lower(*args).compile()
-    seconds = time.perf_counter() - t
-    mem = compiled_memory(compiled)
-    return {"size": f"{height}x{width}", "batch": batch, "remat": remat, "dtype": dtype, "points": points,
-            "params": abstract_bytes(state.params), "batch_stats": abstract_bytes(state.batch_stats),
-            "optimizer": abstract_bytes(state.opt_state), "input_batch": abstract_bytes(inputs),
-            "compiled": mem, "compile_s": round(seconds, 1), "backend": jax.default_backend()}
+    inputs = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in dummy_batch(cfg, batch).items()}
+    return model, cfg, state, inputs, jax.ShapeDtypeStruct((3,), jnp.float32), jax.ShapeDtypeStruct((2,), jnp.uint32)
 
 
 def markdown(rows: list[dict]) -> str:
-    out = ["| size | batch / device | remat | dtype | params MB | AdamW MB | temporaries GB | peak GB | fits 16 GB | fits 80 GB |",
-           "|---|---:|---|---|---:|---:|---:|---:|---|---|"]
+    out = ["| size | batch / device | remat | dtype | params MB | AdamW MB | saved for backward GB | "
+           "temporaries GB | peak GB | fits 16 GB | fits 80 GB |",
+           "|---|---:|---|---|---:|---:|---:|---:|---:|---|---|"]
     for r in rows:
         peak = r["compiled"].get("peak_estimate", 0) / GB
         out.append(f"| {r['size']} | {r['batch']} | {r['remat']} | {r['dtype']} | {r['params'] / 1e6:.1f} | "
-                   f"{r['optimizer'] / 1e6:.1f} | {r['compiled'].get('temp', 0) / GB:.2f} | {peak:.2f} | "
+                   f"{r['optimizer'] / 1e6:.1f} | {r.get('saved_for_backward', 0) / GB:.2f} | "
+                   f"{r['compiled'].get('temp', 0) / GB:.2f} | {peak:.2f} | "
                    + " | ".join("yes" if peak < 0.9 * g else "no" for g in DEVICES_GB) + " |")
     return "\n".join(out) + "\n"
 
@@ -86,6 +121,13 @@ def main(argv=None) -> int:
     path = os.path.join(a.out, "memory_plan.json")
     rows = json.load(open(path, encoding="utf-8"))["rows"] if os.path.exists(path) else []
     done = {(r["size"], r["batch"], r["remat"], r["dtype"]) for r in rows}
+    for r in rows:  # (rows measured before the residuals were counted)
+        if "saved_for_backward" not in r:
+            h_, w_ = (int(v) for v in r["size"].split("x"))
+            r["saved_for_backward"] = saved_for_backward(*setting_inputs(h_, w_, r["batch"], r["remat"], r["dtype"],
+                                                                         r["points"]))
+            print(f"{r['size']} batch {r['batch']} remat {r['remat']} {r['dtype']}: saved for backward "
+                  f"{r['saved_for_backward'] / GB:.2f} GB", flush=True)
     for dtype in a.dtypes.split(","):
         for remat in a.remat.split(","):
             for batch in (int(b) for b in a.batches.split(",")):

@@ -202,6 +202,16 @@ def compute_gradients(params, batch_stats, batch: dict, scale_weights: jax.Array
     with the reference's own kNN). Returns (loss, aux, new batch_stats, grads).
     """
 
+    loss_fn = make_loss_fn(batch_stats, batch, scale_weights, dropout_key, model=model, loss_cfg=loss_cfg,
+                           knn_override=knn_override)
+    (loss, (aux, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    return loss, aux, new_stats, grads
+
+
+def make_loss_fn(batch_stats, batch: dict, scale_weights: jax.Array, dropout_key: jax.Array, *, model,
+                 loss_cfg, knn_override=None) -> Callable:
+    """params -> (loss, (aux, new batch_stats)): the train-mode forward and multi-scale loss that
+    compute_gradients differentiates (experiments/memory_plan.py reads what its vjp saves)."""
     extra = {} if knn_override is None else {"knn_override": knn_override}
 
     def loss_fn(p):
@@ -211,8 +221,7 @@ def compute_gradients(params, batch_stats, batch: dict, scale_weights: jax.Array
                                            loss_cfg.l1_weight, loss_cfg.l2_weight)
         return loss, (aux, updates["batch_stats"])
 
-    (loss, (aux, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-    return loss, aux, new_stats, grads
+    return loss_fn
 
 
 def apply_update(state: TrainState, loss: jax.Array, grads, new_stats) -> tuple[TrainState, jax.Array, jax.Array]:
