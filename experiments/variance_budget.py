@@ -40,6 +40,12 @@ TEST_SET = dict(sequences=42, frames=12, height=48, width=64, seed=1, test_seque
                 balance_kinds=True)
 
 
+def cpu_model() -> str:
+    from tofjax.studies.provenance import cpu_model as model
+
+    return model()
+
+
 def make_data(root: str) -> tuple[str, str]:
     import importlib.util
 
@@ -59,16 +65,13 @@ def make_data(root: str) -> tuple[str, str]:
 
 
 def plan(sources: list[str], replicates: int, floor: int, all_seeds: int = 0) -> list[tuple[str, int]]:
-    """(vary, seed) in run order: the base cell, the floor, replicate 1 of every source, then seeds
-    1..all_seeds of `vary=all` (every source moved, as the committed study; the base cell is its
-    seed 0), then replicates 2.. of every source."""
+    """(vary, seed) in run order: the base cell, the floor, seeds 1..all_seeds of `vary=all`
+    (every source moved, as the committed study; the lever study's cells, the base cell its seed
+    0), then replicate r of every source, r = 1, 2, ..."""
     steps = [("none", 0)] + [("none", s) for s in range(1, floor + 1)]
+    steps += [("all", s) for s in range(1, all_seeds + 1)]
     for r in range(1, replicates):
         steps += [(source, r) for source in sources]
-        if r == 1:
-            steps += [("all", s) for s in range(1, all_seeds + 1)]
-    if replicates < 2:
-        steps += [("all", s) for s in range(1, all_seeds + 1)]
     return steps
 
 
@@ -103,53 +106,83 @@ def committed_reference(rows=("A", "F")) -> dict:
 
 
 def write_report(root: str, results: str, rows=("A", "F")) -> None:
-    """budget.json / budget.md / budget.png in `results` from its committed cell records."""
+    """budget.json / budget.md / budget.png in `results` from its committed cell records: one
+    budget per machine kind that has the base cells (cells pair only on one kind), and the same
+    cells across machine kinds (the rounding of float32 as a source of its own)."""
     import json
 
-    from tofjax.studies import variance
+    from tofjax.studies import paired, variance
 
-    records = variance.load_records(results)
+    everything = variance.load_records(results)
     scenes = variance.split_scenes(os.path.join(root, "data", "test_large"), "test")
     ref = committed_reference(rows)
-    budgets = {m: variance.variance_budget(records, scenes, rows=rows, metric=m) for m in ("rmse", "rel")}
-    # The moving average, where every cell has one: its own budget, and its paired effect on
-    # each cell's score (the same training run scored twice).
-    ema = None
-    if all("ema" in r.get("by_weights", {}) for r in records):
-        averaged = variance.with_weights(records, "ema")
-        from tofjax.studies import paired
-
-        ema = {"budget": variance.variance_budget(averaged, scenes, rows=rows, metric="rmse"),
-               "effect": {row: paired.paired_difference([r["test"]["rmse"] for r in averaged if r["row"] == row],
-                                                        [r["test"]["rmse"] for r in records if r["row"] == row])
-                          for row in rows}}
-    # The base cell is the committed study's seed-0 cell (every source at seed 0): its validation
-    # scores must be those, bit for bit, or the two studies do not pair.
-    base_check = {}
-    for r in records:
-        if r["source"] == "none" and r["seed"] == 0:
-            old = ref["cells"][(r["row"], 0)]["validation"]["tof_visual"]["model"]["rmse"]
-            base_check[r["row"]] = {"validation_rmse": r["validation"]["rmse"], "committed": old,
-                                    "equal": r["validation"]["rmse"] == old}
+    across = {w: variance.across_machines(everything, metric="rmse", weights=w) for w in ("model", "ema")}
+    out = {"machines": {}, "across_machines": across, "reference": {k: v for k, v in ref.items() if k != "cells"}}
+    text = ["# Variance budget: rows A and F (tables written by experiments/variance_budget.py report)\n"]
+    if across["model"]["cells"]:
+        m1, m2 = across["model"]["machines"]
+        text += [f"## The same cells on two kinds of machine: {m1} and {m2}\n",
+                 "Every seed the same; only the CPU (its vector ISA, so float32's rounding) differs. "
+                 f"Test RMSE, {m2} minus {m1}, mm:\n",
+                 "| cell | trained weights | moving average | bit-identical |", "|---|---|---|---|"]
+        for c, e in zip(across["model"]["cells"], across["ema"]["cells"]):
+            text.append(f"| {c['cell']} | {1000 * c['difference']:+.1f} | {1000 * e['difference']:+.1f} | "
+                        f"{'yes' if c['bit_identical'] else 'no'} |")
+        for w, label in (("model", "trained weights"), ("ema", "moving average")):
+            sd = across[w]["sd_cell"]
+            text.append(f"\nSpread of one cell's score from the machine alone ({label}): sd {1000 * sd['sd']:.0f} mm "
+                        f"[{1000 * sd['ci'][0]:.0f}, {1000 * sd['ci'][1]:.0f}] over {sd['n']} pairs.")
+            for p in across[w].get("pairs_of_rows", []):
+                text.append(f"- {p['rows'][1]} - {p['rows'][0]} of {p['cell']} moves by {1000 * p['change']:+.1f} mm "
+                            f"from {m1} to {m2} ({label}).")
+        text.append("")
+    main_machine = None
+    for machine in variance.machines(everything):
+        records = [r for r in everything if r["machine"] == machine and r["source"] != variance.ALL]
+        if {r["row"] for r in records if r["source"] == "none" and r["seed"] == 0} != set(rows):
+            continue
+        budgets = {m: variance.variance_budget(records, scenes, rows=rows, metric=m) for m in ("rmse", "rel")}
+        # The moving average, where every cell has one: its own budget, and its paired effect on
+        # each cell's score (the same training run scored twice).
+        ema = None
+        if all("ema" in r.get("by_weights", {}) for r in records):
+            averaged = variance.with_weights(records, "ema")
+            ema = {"budget": variance.variance_budget(averaged, scenes, rows=rows, metric="rmse"),
+                   "effect": {row: paired.paired_difference([r["test"]["rmse"] for r in averaged if r["row"] == row],
+                                                            [r["test"]["rmse"] for r in records if r["row"] == row])
+                              for row in rows}}
+        # The base cell is the committed study's seed-0 cell (every source at seed 0, trained on
+        # an Intel Xeon): on that machine its validation scores must be those, bit for bit.
+        base_check = {}
+        for r in records:
+            if r["source"] == "none" and r["seed"] == 0:
+                old = ref["cells"][(r["row"], 0)]["validation"]["tof_visual"]["model"]["rmse"]
+                base_check[r["row"]] = {"validation_rmse": r["validation"]["rmse"], "committed": old,
+                                        "equal": r["validation"]["rmse"] == old}
+        out["machines"][machine] = {"budgets": budgets, "ema": ema, "base_cell_check": base_check,
+                                    "cells": len(records)}
+        text += [f"## Trained on {machine} ({len(records)} cells)\n",
+                 "Base cell against the committed study's seed-0 cell: " + ", ".join(
+                     f"{row} validation RMSE {v['validation_rmse']:.6f} vs {v['committed']:.6f} "
+                     f"({'equal' if v['equal'] else 'DIFFERENT'})" for row, v in base_check.items()) + "\n",
+                 variance.report_markdown(budgets["rmse"], reference=ref),
+                 variance.report_markdown(budgets["rel"])]
+        if ema is not None:
+            text += [f"### The moving average of the weights (decay {EMA_DECAY}), scored beside the trained weights\n",
+                     "Paired over the same training runs, EMA minus trained weights, test RMSE in mm: " + "; ".join(
+                         f"{row} {1000 * e['mean']:+.1f} [{1000 * e['ci95'][0]:+.1f}, {1000 * e['ci95'][1]:+.1f}] "
+                         f"over {e['n']} cells" for row, e in ema["effect"].items()) + ".\n",
+                     variance.report_markdown(ema["budget"])]
+        if main_machine is None or len(records) > out["machines"][main_machine]["cells"]:
+            main_machine = machine
+    if main_machine is None:
+        raise SystemExit(f"{results}/cells: no machine has the base cells (vary=none, seed 0) of rows {rows}")
     with open(os.path.join(results, "budget.json"), "w", encoding="utf-8") as f:
-        json.dump({"budgets": budgets, "ema": ema, "base_cell_check": base_check,
-                   "reference": {k: v for k, v in ref.items() if k != "cells"}}, f, indent=1)
-    text = ["# Variance budget: rows A and F (tables written by experiments/variance_budget.py report)\n",
-            "Base cell = the committed study's seed-0 cell: " + ", ".join(
-                f"{row} validation RMSE {v['validation_rmse']:.6f} vs {v['committed']:.6f} "
-                f"({'equal' if v['equal'] else 'DIFFERENT'})" for row, v in base_check.items()) + "\n",
-            variance.report_markdown(budgets["rmse"], reference=ref),
-            variance.report_markdown(budgets["rel"])]
-    if ema is not None:
-        text += [f"## The moving average of the weights (decay {EMA_DECAY}), scored beside the trained weights\n",
-                 "Paired over the same training runs, EMA minus trained weights, test RMSE in mm: " + "; ".join(
-                     f"{row} {1000 * e['mean']:+.1f} [{1000 * e['ci95'][0]:+.1f}, {1000 * e['ci95'][1]:+.1f}] "
-                     f"over {e['n']} cells" for row, e in ema["effect"].items()) + ".\n",
-                 variance.report_markdown(ema["budget"])]
+        json.dump(out, f, indent=1)
     with open(os.path.join(results, "budget.md"), "w", encoding="utf-8") as f:
         f.write("\n".join(text))
-    variance.save_figure(budgets["rmse"], os.path.join(results, "budget.png"))
-    print(f"wrote {results}/budget.md (+ .json, .png)")
+    variance.save_figure(out["machines"][main_machine]["budgets"]["rmse"], os.path.join(results, "budget.png"))
+    print(f"wrote {results}/budget.md (+ .json, .png; the figure: {main_machine})")
 
 
 LEVERS = os.path.join(REPO, "experiments", "results", "ablation_levers")
@@ -162,12 +195,24 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
 
     from tofjax.studies import levers, variance
 
-    records = variance.load_records(results)
+    everything = variance.load_records(results)
     scenes = variance.split_scenes(os.path.join(root, "data", "test_large"), "test")
-    budget_only = [r for r in records if r["source"] != variance.ALL]
-    budgets = {w: variance.variance_budget(variance.with_weights(budget_only, w), scenes, metric="rmse")
-               for w in levers.WEIGHTS}
-    chosen = levers.choose_design(budgets)
+    # One machine kind's cells (they pair only there): the one with the most vary=all cells.
+    counts = {m: sum(r["machine"] == m and r["source"] == variance.ALL for r in everything)
+              for m in variance.machines(everything)}
+    machine = max(counts, key=lambda m: counts[m])
+    records = [r for r in everything if r["machine"] == machine]
+    # The design is chosen on the budget's cells of that machine (of another where it has none).
+    budgets = None
+    for m in sorted(counts, key=lambda m: m != machine):
+        budget_only = [r for r in everything if r["machine"] == m and r["source"] != variance.ALL]
+        if {r["row"] for r in budget_only if r["source"] == "none" and r["seed"] == 0} == {"A", "F"}:
+            budgets = {w: variance.variance_budget(variance.with_weights(budget_only, w), scenes, metric="rmse")
+                       for w in levers.WEIGHTS}
+            chosen = {**levers.choose_design(budgets), "budget_machine": m}
+            break
+    if budgets is None:
+        raise SystemExit(f"{results}/cells: no machine has the budget's base cells of rows A and F")
     with open(COMMITTED, encoding="utf-8") as f:
         study = json.load(f)
     committed = {r["row"]: r["diff_to_reference"]["tof_visual"]["rmse"] for r in study["rows"]
@@ -179,12 +224,12 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
                                  for row in rows])
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "study.json"), "w", encoding="utf-8") as f:
-        json.dump({"chosen": chosen, "reference": reference, "comparisons": comparisons,
+        json.dump({"machine": machine, "chosen": chosen, "reference": reference, "comparisons": comparisons,
                    "seeds_for": {c["row"]: levers.seeds_for(effect, c) for c in comparisons},
                    "committed": {row: committed[row] for row in rows if row in committed},
                    "cells": sorted(f"{r['source']}/{r['row']}/seed_{r['seed']}" for r in records)}, f, indent=1)
     text = ["# The lever study's tables (written by experiments/variance_budget.py levers)\n",
-            "Chosen on the budget's cells: " + ", ".join(
+            f"Cells trained on {machine}. Chosen on the budget's cells ({chosen['budget_machine']}): " + ", ".join(
                 f"{w} weights: summed training sd of F - A {1000 * v:.0f} mm" for w, v in chosen["why"].items())
             + f" -> **{chosen['weights']}** weights, the whole test set.\n",
             levers.report_markdown(comparisons, committed, chosen=chosen, effect=effect)]
@@ -221,6 +266,12 @@ def main(argv=None) -> int:
     t0 = time.time()
     train, test = make_data(a.root)
     sources = [s for s in a.sources.split(",") if s]
+    # Float32 rounds by the CPU's vector ISA, so cells pair only on one kind of machine: records
+    # are kept per machine, and a step is done when this machine's records are in.
+    from tofjax.studies import variance
+
+    machine = variance.machine_slug(cpu_model())
+    print(f"machine: {machine}", flush=True)
     steps = plan(sources, a.replicates, a.floor, a.all_seeds)
     for i, (vary, seed) in enumerate(steps, 1):
         if a.stop_after_minutes and time.time() - t0 > 60 * a.stop_after_minutes:
@@ -228,7 +279,7 @@ def main(argv=None) -> int:
             break
         # A fresh checkout has the committed records, not the sweep's workdirs: train only the rest.
         rows = [row for row in a.rows.split(",")
-                if not os.path.exists(os.path.join(a.results, "cells", vary, row, f"seed_{seed}.json"))]
+                if not os.path.exists(os.path.join(a.results, "cells", machine, vary, row, f"seed_{seed}.json"))]
         if not rows:
             print(f"[{i}/{len(steps)}] vary={vary} seed={seed}: committed records, skipped", flush=True)
             continue

@@ -100,14 +100,14 @@ def test_the_runner_writes_the_lever_study_from_committed_records(tmp_path, monk
     runner = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(runner)
     plan = runner.plan(["init"], 3, 0, all_seeds=2)
-    assert plan == [("none", 0), ("init", 1), ("all", 1), ("all", 2), ("init", 2)]
+    assert plan == [("none", 0), ("all", 1), ("all", 2), ("init", 1), ("init", 2)]
     results, root = tmp_path / "results", tmp_path / "root"
     records = _cells(-0.05, sd_seed=0.03, sd_scene=0.05, seeds=5)
     for r in records[2:]:  # (an init source, for the budget: seeds 1..4 of the same planted cells)
         if r["source"] == "all":
             records.append({**r, "source": "init", "seed": r["seed"]})
     for r in records:
-        path = results / "cells" / r["source"] / r["row"] / f"seed_{r['seed']}.json"
+        path = results / "cells" / "amd-epyc" / r["source"] / r["row"] / f"seed_{r['seed']}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(r))
     split = {"test": [{"rgb_name": f"{s}/color/{f:06d}.png", "gt_name": "x", "guide_name": "x"}
@@ -119,4 +119,5 @@ def test_the_runner_writes_the_lever_study_from_committed_records(tmp_path, monk
     assert "| F - A | before: committed study, model | 5 | 4 | 111 |" in md  # the committed study's F - A
     study = json.loads((tmp_path / "levers" / "study.json").read_text())
     assert study["comparisons"][0]["seeds"] == [0, 1, 2, 3, 4] and study["chosen"]["weights"] in levers.WEIGHTS
+    assert study["machine"] == study["chosen"]["budget_machine"] == "amd-epyc"
     assert (tmp_path / "levers" / "study.png").stat().st_size > 0

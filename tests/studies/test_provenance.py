@@ -12,6 +12,7 @@ def test_provenance_names_code_libraries_flags_and_machine(monkeypatch):
     assert p["libraries"]["jax"] == jax.__version__ and p["libraries"]["flax"]
     assert p["xla_flags"] == "--xla_cpu_use_fusion_emitters=false"
     assert p["device_count"] == jax.device_count() and p["process_count"] == 1 and p["cpu"]
+    assert "vector ISA" in p["cpu_isa"]
     state = git_state()  # the tests run from a checkout
     assert len(state["commit"]) == 40 and isinstance(state["dirty"], bool)
     assert git_state("/") == {"commit": None, "dirty": None}

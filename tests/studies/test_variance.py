@@ -176,12 +176,17 @@ def test_the_budget_runner_plans_a_useful_order_and_reports_from_committed_recor
     assert runner.plan(["init", "data_order"], 3, 1) == [("none", 0), ("none", 1), ("init", 1), ("data_order", 1),
                                                          ("init", 2), ("data_order", 2)]
     results, root = tmp_path / "results", tmp_path / "root"
-    for r in _records():
-        r["by_weights"] = {"ema": {k: r[k] for k in ("test", "test_per_record", "validation",
-                                                      "validation_per_record")}}
-        path = results / "cells" / r["source"] / r["row"] / f"seed_{r['seed']}.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(r))
+    records = _records()
+    # The same base and init cells again on another kind of machine, each score moved a little.
+    other = [{**r, "test": {**r["test"], "rmse": r["test"]["rmse"] + 0.01 * (-1) ** i}}
+             for i, r in enumerate(records) if r["source"] in ("none", "init") and r["seed"] <= 1]
+    for machine, group in (("intel-xeon-processor", records), ("amd-epyc", other)):
+        for r in group:
+            r = {**r, "by_weights": {"ema": {k: r[k] for k in ("test", "test_per_record", "validation",
+                                                                "validation_per_record")}}}
+            path = results / "cells" / machine / r["source"] / r["row"] / f"seed_{r['seed']}.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(r))
     split = {"test": [{"rgb_name": f"{s}/color/{f:06d}.png", "gt_name": "x", "guide_name": "x"}
                       for s in SCENES for f in range(FRAMES)], "train": [], "val": []}
     (root / "data" / "test_large").mkdir(parents=True)
@@ -190,5 +195,25 @@ def test_the_budget_runner_plans_a_useful_order_and_reports_from_committed_recor
     md = (results / "budget.md").read_text()
     assert "| data_order | 12 |" in md and "The moving average of the weights" in md
     assert "A validation RMSE" in md  # the base cell checked against the committed study's
-    assert json.loads((results / "budget.json").read_text())["ema"]["effect"]["A"]["n"] == 35
+    assert "## Trained on intel-xeon-processor (70 cells)" in md and "## Trained on amd-epyc (6 cells)" in md
+    assert "The same cells on two kinds of machine: amd-epyc and intel-xeon-processor" in md
+    assert "| init/A/seed_1 | -10.0 |" in md or "| init/A/seed_1 | +10.0 |" in md
+    out = json.loads((results / "budget.json").read_text())
+    assert out["machines"]["intel-xeon-processor"]["ema"]["effect"]["A"]["n"] == 35
+    assert out["across_machines"]["model"]["sd_cell"]["sd"] == pytest.approx(0.01 / math.sqrt(2))
     assert (results / "budget.png").stat().st_size > 0
+
+
+def test_records_are_kept_per_machine_and_do_not_mix():
+    assert variance.machine_slug("Intel(R) Xeon(R) Processor") == "intel-xeon-processor"
+    assert variance.machine_slug("AMD EPYC") == "amd-epyc" and variance.machine_slug(None) == "unknown"
+    cell = {"provenance": {"train": [{"cpu": "AMD EPYC 7B13"}]}}
+    assert variance.record_machine(cell) == "amd-epyc-7b13"
+    records = [{**r, "machine": m} for r in _records()[:4] for m in ("a", "b")]
+    with pytest.raises(DataError, match="several machines"):
+        variance.variance_budget(records, [s for s in SCENES for _ in range(FRAMES)])
+    for r in records:
+        r["by_weights"] = {}
+    across = variance.across_machines(records)
+    assert [c["bit_identical"] for c in across["cells"]] == [True] * 4  # the same numbers on both
+    assert across["sd_cell"]["sd"] == 0.0 and len(across["pairs_of_rows"]) == 2

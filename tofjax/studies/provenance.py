@@ -64,11 +64,14 @@ def provenance(hosts: list[str] | None = None) -> dict:
     import jax
 
     import tofjax
+    from tofjax import cpu_flags
 
     devices = jax.devices()
     return {"tofjax": tofjax.__version__, "git": git_state(), "libraries": library_versions(),
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "backend": jax.default_backend(),
             "device_kind": devices[0].device_kind if devices else None, "device_count": len(devices),
             "process_count": jax.process_count(), "cpu": cpu_model(), "cpu_count": os.cpu_count(),
+            # float32 results round by the vector ISA: a cell's numbers repeat only on its kind
+            "cpu_isa": cpu_flags.host_report(),
             "host": socket.gethostname(), "hosts": list(hosts) if hosts else [socket.gethostname()],
             "python": platform.python_version()}

@@ -39,6 +39,7 @@ import glob
 import json
 import math
 import os
+import re
 from typing import Sequence
 
 import numpy as np
@@ -57,6 +58,19 @@ RECORD_FILE = "cell_record.json"
 
 # -- the per-cell records --
 
+def machine_slug(cpu: str | None) -> str:
+    """A folder name for a CPU model ("Intel(R) Xeon(R) Processor" -> "intel-xeon-processor").
+    Float32 results round by the vector ISA, so the records are kept per machine kind."""
+    text = re.sub(r"\((r|tm)\)", "", (cpu or "unknown").lower())
+    return re.sub(r"[^a-z0-9]+", "-", text).strip("-") or "unknown"
+
+
+def record_machine(cell: dict) -> str:
+    """The machine_slug of the CPU a cell trained on (its train provenance)."""
+    train = cell.get("provenance", {}).get("train") or [{}]
+    return machine_slug(train[0].get("cpu"))
+
+
 def cell_record(cell: dict, source: str, protocol: str = "tof_visual") -> dict:
     """The compact record of a sweep cell.json (written with per_sample_scores): its scores and
     per-record scores on test and validation under `protocol` (metres; REL a fraction), its
@@ -69,6 +83,7 @@ def cell_record(cell: dict, source: str, protocol: str = "tof_visual") -> dict:
            "seed_sources": cfg.get("seed_sources", {}), "ema_decay": cfg.get("ema_decay", 0.0),
            "protocol": protocol, "weights": cell.get("weights", "model"),
            "train_seconds": cell.get("train_seconds"), "provenance": cell.get("provenance", {})}
+    out["machine"] = record_machine(out)
     out.update(_scores(cell, protocol))
     # Other weights of the same training run (sweep config.weights, e.g. the moving average).
     out["by_weights"] = {w: _scores(v, protocol) for w, v in cell.get("by_weights", {}).items()}
@@ -102,7 +117,7 @@ def with_weights(records: Sequence[dict], weights: str) -> list[dict]:
 
 def export_cells(sweep_root: str, out_dir: str, protocol: str = "tof_visual") -> list[str]:
     """Every finished cell of the per-source sweeps under sweep_root (<source>/<row>/seed_<s>/
-    cell.json) as out_dir/cells/<source>/<row>/seed_<s>.json; returns the files written."""
+    cell.json) as out_dir/cells/<machine>/<source>/<row>/seed_<s>.json; returns the files written."""
     written = []
     for path in sorted(glob.glob(os.path.join(sweep_root, "*", "*", "seed_*", "cell.json"))):
         seed_dir = os.path.dirname(path)
@@ -112,7 +127,8 @@ def export_cells(sweep_root: str, out_dir: str, protocol: str = "tof_visual") ->
             continue
         with open(path, encoding="utf-8") as f:
             record = cell_record(json.load(f), source, protocol)
-        target = os.path.join(out_dir, "cells", source, os.path.basename(row_dir), os.path.basename(seed_dir) + ".json")
+        target = os.path.join(out_dir, "cells", record["machine"], source, os.path.basename(row_dir),
+                              os.path.basename(seed_dir) + ".json")
         os.makedirs(os.path.dirname(target), exist_ok=True)
         tmp = target + ".tmp"
         with open(tmp, "w", encoding="utf-8") as f:
@@ -122,14 +138,63 @@ def export_cells(sweep_root: str, out_dir: str, protocol: str = "tof_visual") ->
     return written
 
 
-def load_records(out_dir: str) -> list[dict]:
+def load_records(out_dir: str, machine: str | None = None) -> list[dict]:
+    """The cell records under out_dir/cells/<machine>/ (every machine's where machine is None;
+    each record names its machine)."""
     records = []
-    for path in sorted(glob.glob(os.path.join(out_dir, "cells", "*", "*", "seed_*.json"))):
+    for path in sorted(glob.glob(os.path.join(out_dir, "cells", machine or "*", "*", "*", "seed_*.json"))):
         with open(path, encoding="utf-8") as f:
-            records.append(json.load(f))
+            records.append({"machine": path.split(os.sep)[-4], **json.load(f)})
     if not records:
-        raise DataError(f"{out_dir}/cells: no cell records (export_cells writes them)")
+        raise DataError(f"{out_dir}/cells/{machine or '*'}: no cell records (export_cells writes them)")
     return records
+
+
+def machines(records: Sequence[dict]) -> list[str]:
+    return sorted({r.get("machine", "unknown") for r in records})
+
+
+def one_machine(records: Sequence[dict], what: str) -> None:
+    """Refuse (one line) records trained on several kinds of machine where they must pair."""
+    found = machines(records)
+    if len(found) > 1:
+        raise DataError(f"{what}: records from several machines ({', '.join(found)}); float32 rounds by the "
+                        "CPU's vector ISA, so pass one machine's records")
+
+
+def across_machines(records: Sequence[dict], metric: str = "rmse", weights: str = "model") -> dict:
+    """The same cell (source, row, seed: every seed the same) trained on two kinds of machine.
+
+    Returns {"machines": [m1, m2], "cells": [{"cell", "difference": m2 - m1 score, "bit_identical"}],
+    "sd_cell": the spread one cell's score has from the machine alone, sqrt(mean d^2 / 2), with
+    its chi-square interval (d = the difference of two independent draws of the rounding, its
+    mean zero by symmetry), "pairs_of_rows": the change of the paired difference b - a from m1 to
+    m2 where both rows of a cell are on both machines}."""
+    found = machines(records)
+    if len(found) < 2:
+        return {"machines": found, "cells": [], "sd_cell": None}
+    m1, m2 = found[:2]
+    by = {}
+    for r in with_weights(records, weights):
+        by[(r["machine"], r["source"], r["row"], r["seed"])] = r["test"][metric]
+    keys = sorted({k[1:] for k in by if k[0] == m1} & {k[1:] for k in by if k[0] == m2})
+    cells = [{"cell": f"{src}/{row}/seed_{seed}", "difference": by[(m2, src, row, seed)] - by[(m1, src, row, seed)],
+              "bit_identical": by[(m2, src, row, seed)] == by[(m1, src, row, seed)]} for src, row, seed in keys]
+    out = {"machines": [m1, m2], "metric": metric, "weights": weights, "cells": cells, "sd_cell": None}
+    d = np.array([c["difference"] for c in cells])
+    if len(d):
+        n = len(d)
+        ms = float(np.mean(d ** 2)) / 2
+        lo_q, hi_q = scipy_stats.chi2.ppf([0.975, 0.025], n)
+        out["sd_cell"] = {"n": n, "sd": math.sqrt(ms), "ci": [math.sqrt(n * ms / lo_q), math.sqrt(n * ms / hi_q)]}
+    rows = sorted({k[1] for k in keys})
+    if len(rows) == 2:
+        a, b = rows
+        both = sorted({(src, seed) for src, row, seed in keys if (src, b, seed) in set(keys) and (src, a, seed) in set(keys)})
+        out["pairs_of_rows"] = [{"cell": f"{src}/seed_{seed}", "rows": [a, b],
+                                 "change": (by[(m2, src, b, seed)] - by[(m2, src, a, seed)])
+                                 - (by[(m1, src, b, seed)] - by[(m1, src, a, seed)])} for src, seed in both]
+    return out
 
 
 def split_scenes(data_root: str, split: str) -> list[str]:
@@ -208,6 +273,7 @@ def variance_budget(records: Sequence[dict], scenes: Sequence[str], *, rows: tup
     "scenes": {...}, "shares": {...}, "all_scenes": J_total} in metres^2 (REL: fraction^2).
     """
     a, b = rows
+    one_machine(records, "variance_budget")
     rng = np.random.default_rng(seed)
     base = {r["row"]: r for r in records if r["source"] == FLOOR and r["seed"] == 0}
     if set(base) != {a, b}:
