@@ -94,16 +94,29 @@ def setting_inputs(height: int, width: int, batch: int, remat: str, dtype: str, 
     return model, cfg, state, inputs, jax.ShapeDtypeStruct((3,), jnp.float32), jax.ShapeDtypeStruct((2,), jnp.uint32)
 
 
+def lower_bound(r: dict) -> float:
+    """Bytes any schedule needs at the step's backward pass: parameters, their gradient, AdamW's
+    moments, BatchNorm statistics, the input batch and the activations saved for the backward."""
+    return (2 * r["params"] + r["optimizer"] + r["batch_stats"] + r["input_batch"]
+            + r.get("saved_for_backward", 0))
+
+
 def markdown(rows: list[dict]) -> str:
+    """The table: XLA:CPU's compiled peak (what this CPU's schedule takes) and the program's own
+    lower bound (lower_bound: what a memory-aware schedule, as XLA's GPU and TPU backends have,
+    cannot go below), each against 16 GB and 80 GB with a 10 % margin."""
     out = ["| size | batch / device | remat | dtype | params MB | AdamW MB | saved for backward GB | "
-           "temporaries GB | peak GB | fits 16 GB | fits 80 GB |",
-           "|---|---:|---|---|---:|---:|---:|---:|---:|---|---|"]
+           "XLA:CPU temporaries GB | XLA:CPU peak GB | lower bound GB | CPU peak fits 16 / 80 GB | "
+           "lower bound fits 16 / 80 GB |",
+           "|---|---:|---|---|---:|---:|---:|---:|---:|---:|---|---|"]
     for r in rows:
         peak = r["compiled"].get("peak_estimate", 0) / GB
+        low = lower_bound(r) / GB
         out.append(f"| {r['size']} | {r['batch']} | {r['remat']} | {r['dtype']} | {r['params'] / 1e6:.1f} | "
                    f"{r['optimizer'] / 1e6:.1f} | {r.get('saved_for_backward', 0) / GB:.2f} | "
-                   f"{r['compiled'].get('temp', 0) / GB:.2f} | {peak:.2f} | "
-                   + " | ".join("yes" if peak < 0.9 * g else "no" for g in DEVICES_GB) + " |")
+                   f"{r['compiled'].get('temp', 0) / GB:.2f} | {peak:.2f} | {low:.2f} | "
+                   + " / ".join("yes" if peak < 0.9 * g else "no" for g in DEVICES_GB) + " | "
+                   + " / ".join("yes" if low < 0.9 * g else "no" for g in DEVICES_GB) + " |")
     return "\n".join(out) + "\n"
 
 

@@ -30,6 +30,9 @@ def test_saved_activations_follow_remat_dtype_and_batch(plan):
     assert saved[(1, "none", "bfloat16")] < 0.8 * one
     assert 1.7 * one < saved[(2, "none", "float32")] < 2.1 * one  # activations scale with the batch
     row = {"size": "48x64", "batch": 1, "remat": "none", "dtype": "float32", "params": 30e6, "optimizer": 60e6,
-           "saved_for_backward": one, "compiled": {"temp": 20e9, "peak_estimate": 20e9}}
+           "batch_stats": 0.0, "input_batch": 0.0, "saved_for_backward": 10e9,
+           "compiled": {"temp": 20e9, "peak_estimate": 20e9}}
+    assert plan.lower_bound(row) == pytest.approx(10.12e9)
     md = plan.markdown([row])
-    assert "| 48x64 | 1 | none | float32 | 30.0 | 60.0 |" in md and md.rstrip().endswith("| no | yes |")
+    assert "| 48x64 | 1 | none | float32 | 30.0 | 60.0 | 10.00 | 20.00 | 20.00 | 10.12 |" in md
+    assert md.rstrip().endswith("| no / yes | yes / yes |")
