@@ -29,6 +29,7 @@ import math
 from typing import Sequence
 
 import numpy as np
+from scipy import stats as scipy_stats
 
 from tofjax.errors import DataError
 from tofjax.studies import paired, variance
@@ -81,8 +82,6 @@ def design_spread(ref: Sequence[dict], other: Sequence[dict], scenes: Sequence[s
             variances.append(np.var(d, ddof=1))
         mean, var, size = float(np.mean(means)), float(np.mean(variances)), test_size
     sd = math.sqrt(var)
-    from scipy import stats as scipy_stats
-
     half = float(scipy_stats.t.ppf(1 - paired.ALPHA / 2, n - 1) * sd / math.sqrt(n))
     return {"weights": weights, "scenes": size, "n": n, "mean": mean, "sd": sd, "ci_half_width": half,
             "detectable": paired.detectable_difference(sd, n) if sd > 0 else None}
@@ -107,7 +106,8 @@ def compare(records: Sequence[dict], scenes: Sequence[str], *, reference: str, r
 
     Returns {"row", "reference", "seeds", "designs": [design_spread...], "chosen": {paired
     statistics (paired.paired_difference) at the chosen design, "two_level": the seeds-and-scenes
-    bootstrap, "expected"}, "train_seconds": mean per cell}."""
+    bootstrap, "expected"}, "train_seconds": the median per cell (robust to a cell slowed by
+    other work on the machine)}."""
     a, b = seed_cells(records, reference), seed_cells(records, row)
     seeds = sorted(set(a) & set(b))
     if len(seeds) < 2:
@@ -122,7 +122,7 @@ def compare(records: Sequence[dict], scenes: Sequence[str], *, reference: str, r
     seconds = [r["train_seconds"] for r in (*ref, *other) if r.get("train_seconds")]
     return {"row": row, "reference": reference, "seeds": seeds, "metric": metric, "designs": designs,
             "chosen": {**stats, "weights": w, "two_level": two_level, "expected": expected},
-            "train_seconds": float(np.mean(seconds)) if seconds else None}
+            "train_seconds": float(np.median(seconds)) if seconds else None}
 
 
 def claims(comparisons: Sequence[dict]) -> list[dict]:
@@ -138,7 +138,7 @@ def claims(comparisons: Sequence[dict]) -> list[dict]:
 
 def seeds_for(effect: float, comparison: dict) -> dict:
     """Seeds per row that detect `effect` (metres) at the chosen design's spread, and their cost:
-    two rows' cells of the comparison's mean training time, in CPU-hours of this machine."""
+    two rows' cells at the comparison's median training time, in CPU-hours of this machine."""
     sd = comparison["chosen"]["std"]
     n = paired.seeds_needed(effect, sd) if sd else None
     sec = comparison.get("train_seconds")
@@ -191,7 +191,7 @@ def report_markdown(comparisons: Sequence[dict], committed: dict[str, dict], *, 
                    f"{c['verdict']} |")
     out += ["", f"## Seeds that would detect a {_mm(effect)} mm difference\n",
             "At the chosen design's observed spread (paired.seeds_needed); cost = both rows' cells at "
-            "the comparison's mean training time per cell on this machine (2 cores), training only.\n",
+            "the comparison's median training time per cell on this machine (2 cores), training only.\n",
             "| comparison | sd (mm) | seeds per row | CPU-hours |", "|---|---|---|---|"]
     for c in comparisons:
         s = seeds_for(effect, c)
