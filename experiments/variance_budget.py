@@ -233,8 +233,33 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
                 f"{w} weights: summed training sd of F - A {1000 * v:.0f} mm" for w, v in chosen["why"].items())
             + f" -> **{chosen['weights']}** weights, the whole test set.\n",
             levers.report_markdown(comparisons, committed, chosen=chosen, effect=effect)]
-    with open(os.path.join(out, "tables.md"), "w", encoding="utf-8") as f:
-        f.write("\n".join(text))
+    # Do the sources add? The budget's per-source spreads of F - A against the spread with every
+    # source moved at once (the vary=all cells), both on the whole test set.
+    f = next((c for c in comparisons if c["row"] == "F"), None)
+    if f is not None:
+        lines = ["", "## Do the sources add?\n",
+                 f"sd of F - A over the budget's replicates of one source ({chosen['budget_machine']}), and over "
+                 "the vary=all seeds (every source moved), whole test set, mm, 95 % chi-square intervals:\n",
+                 "| weights | " + " | ".join(k for k in budgets["model"]["sources"] if k != "none")
+                 + " | sum of the sources | every source moved |",
+                 "|---|" + "---|" * (len([k for k in budgets["model"]["sources"] if k != "none"]) + 2)]
+        for w in levers.WEIGHTS:
+            b = budgets[w]
+            cells = []
+            for k, v in b["sources"].items():
+                if k == "none":
+                    continue
+                d = v["difference"]
+                cells.append(f"{1000 * d['sd']:.0f} [{1000 * d['ci'][0] ** 0.5:.0f}, {1000 * d['ci'][1] ** 0.5:.0f}] "
+                             f"(n {d['n']})" if d["sd"] is not None else "-")
+            summed = variance.summed_training_variance(b)["difference"]
+            moved = next(d for d in f["designs"] if d["weights"] == w and d["scenes"] == len(set(scenes)))
+            all_ci = moved["variance_ci"]
+            lines.append(f"| {w} | " + " | ".join(cells) + f" | {1000 * summed ** 0.5:.0f} | {1000 * moved['sd']:.0f} "
+                         f"[{1000 * all_ci['ci'][0] ** 0.5:.0f}, {1000 * all_ci['ci'][1] ** 0.5:.0f}] (n {moved['n']}) |")
+        text += lines
+    with open(os.path.join(out, "tables.md"), "w", encoding="utf-8") as f_:
+        f_.write("\n".join(text) + "\n")
     levers.save_figure(comparisons, committed, os.path.join(out, "study.png"))
     print(f"wrote {out}/tables.md (+ study.json, study.png)")
 

@@ -117,6 +117,7 @@ def test_the_runner_writes_the_lever_study_from_committed_records(tmp_path, monk
     runner.write_levers(str(root), str(results), str(tmp_path / "levers"))
     md = (tmp_path / "levers" / "tables.md").read_text()
     assert "| F - A | before: committed study, model | 5 | 4 | 111 |" in md  # the committed study's F - A
+    assert "## Do the sources add?" in md and "| model | 16 [9, 45] (n 5) | 16 |" in md
     study = json.loads((tmp_path / "levers" / "study.json").read_text())
     assert study["comparisons"][0]["seeds"] == [0, 1, 2, 3, 4] and study["chosen"]["weights"] in levers.WEIGHTS
     assert study["machine"] == study["chosen"]["budget_machine"] == "amd-epyc"

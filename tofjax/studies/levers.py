@@ -61,7 +61,8 @@ def design_spread(ref: Sequence[dict], other: Sequence[dict], scenes: Sequence[s
     ref/other: the two rows' records, seed for seed. test_size None: the whole test set (the
     cells' own split scores, and paired.paired_difference of them); an int: the expected variance
     over random kind-balanced subsets of that many scenes. Returns {"weights", "scenes", "n",
-    "mean", "sd", "ci_half_width", "detectable"} in the metric's units (metres for RMSE)."""
+    "mean", "sd", "ci_half_width", "detectable", and for the whole test set "differences" and
+    "variance_ci" (variance.variance_ci)} in the metric's units (metres for RMSE)."""
     n = len(ref)
     if n != len(other) or n < 2:
         raise DataError(f"design_spread: need the same >= 2 seeds in both rows, have {n} and {len(other)}")
@@ -70,7 +71,7 @@ def design_spread(ref: Sequence[dict], other: Sequence[dict], scenes: Sequence[s
         stats = paired.paired_difference([_score(r, weights, metric) for r in other],
                                          [_score(r, weights, metric) for r in ref])
         mean, var = stats["mean"], stats["std"] ** 2
-        size = len(all_scenes)
+        size, differences = len(all_scenes), stats["differences"]
     else:
         rng = np.random.default_rng(seed)
         tables = [(_per_scene(a, weights, metric, scenes), _per_scene(b, weights, metric, scenes))
@@ -80,11 +81,12 @@ def design_spread(ref: Sequence[dict], other: Sequence[dict], scenes: Sequence[s
             d = [np.mean([tb[s] - ta[s] for s in sub]) for ta, tb in tables]
             means.append(np.mean(d))
             variances.append(np.var(d, ddof=1))
-        mean, var, size = float(np.mean(means)), float(np.mean(variances)), test_size
+        mean, var, size, differences = float(np.mean(means)), float(np.mean(variances)), test_size, None
     sd = math.sqrt(var)
     half = float(scipy_stats.t.ppf(1 - paired.ALPHA / 2, n - 1) * sd / math.sqrt(n))
     return {"weights": weights, "scenes": size, "n": n, "mean": mean, "sd": sd, "ci_half_width": half,
-            "detectable": paired.detectable_difference(sd, n) if sd > 0 else None}
+            "detectable": paired.detectable_difference(sd, n) if sd > 0 else None,
+            "differences": differences, "variance_ci": variance.variance_ci(differences) if differences else None}
 
 
 def choose_design(budget_by_weights: dict[str, dict]) -> dict:
