@@ -30,3 +30,15 @@ def test_provenance_line_counts_commits_and_flags():
     assert "commits aaaaaaaaaa (3); bbbbbbbbbb dirty (1)" in line
     assert "XLA_FLAGS '' (3); '-x' (1)" in line and "over 2 cells" in line
     assert tables.provenance_line({"cells": [{"results": {}}]}).startswith("Provenance: not recorded")
+
+
+def test_provenance_line_warns_when_cells_trained_on_several_cpus():
+    def cell(cpu):
+        rec = {"git": {"commit": "a" * 40, "dirty": False}, "libraries": {"jax": "0.10.2", "flax": "0.12.8",
+               "optax": "0.2.9"}, "xla_flags": "", "device_kind": "cpu", "device_count": 1, "process_count": 1,
+               "cpu": cpu}
+        return {"provenance": {"train": [rec], "evaluate": rec}}
+
+    assert "kinds of CPU" not in tables.provenance_line({"cells": [cell("AMD EPYC"), cell("AMD EPYC")]})
+    line = tables.provenance_line({"cells": [cell("AMD EPYC"), cell("Intel(R) Xeon(R) Processor")]})
+    assert "Cells were trained on 2 kinds of CPU" in line

@@ -406,10 +406,17 @@ def provenance_line(summary: dict) -> str:
     def devices(r):
         return f"{r['device_count']} x {r['device_kind']}"
 
-    return (f"Provenance ({len(records)} training and evaluation calls over {len(summary.get('cells', []))} "
+    line = (f"Provenance ({len(records)} training and evaluation calls over {len(summary.get('cells', []))} "
             f"cells): commits {count(commit)}; {count(libraries)}; XLA_FLAGS {count(lambda r: repr(r['xla_flags']))}; "
             f"devices {count(devices)}; processes {count(lambda r: r['process_count'])}; "
             f"CPU {count(lambda r: r['cpu'])}.")
+    trained_on = {r.get("cpu") for c in summary.get("cells", []) for r in (c.get("provenance") or {}).get("train") or []}
+    if len(trained_on) > 1:
+        # Float32 rounds by the vector ISA, and the training amplifies the last bit into a
+        # seed's worth of spread (experiments/results/variance_budget.md).
+        line += (f" Cells were trained on {len(trained_on)} kinds of CPU: a pair of cells from two kinds differs "
+                 "by the rounding as well as by the rows.")
+    return line
 
 
 def write_csv(path: str, summary: dict) -> None:
