@@ -14,8 +14,13 @@ What a source contributes:
   95 % interval), per row;
 - to a paired difference of rows a - b: the variance of a_r - b_r over its replicates (both rows
   trained with the same replicate seed).
-Sources are assumed to add (no interaction); the check is the committed all-sources study
-(every seed moves every source), whose spread the sum should match within its interval.
+Sources are assumed to add (no interaction); the check is the all-sources cells (`vary=all`:
+every seed moves every source), whose spread the sum should match within its interval.
+
+Machines: float32 rounds by the CPU's vector ISA, so a cell repeats bit for bit only on its own
+kind of CPU. Records are kept per machine (`cells/<machine>/`, machine_slug of the cell's train
+provenance), a budget reads one machine's records (variance_budget refuses a mix), and the same
+cell trained on two kinds is a replicate of the rounding (`across_machines`).
 
 The test scenes enter twice:
 - `test set of J scenes`: the training variances above are of the mean over the whole large
