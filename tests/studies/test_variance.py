@@ -217,3 +217,39 @@ def test_records_are_kept_per_machine_and_do_not_mix():
     across = variance.across_machines(records)
     assert [c["bit_identical"] for c in across["cells"]] == [True] * 4  # the same numbers on both
     assert across["sd_cell"]["sd"] == 0.0 and len(across["pairs_of_rows"]) == 2
+
+
+def test_the_crossed_interval_covers_seeds_and_scenes_at_its_level():
+    """Seeds and scenes random: over repeated planted studies (5 seeds, 40 scenes) the 95 %
+    interval covers the true mean about 95 % of the time, where the paired t over seeds alone
+    (scenes fixed) covers less, and with no scene effect it is the paired t."""
+    rng = np.random.default_rng(0)
+    covered, covered_fixed = 0, 0
+    trials = 400
+    for _ in range(trials):
+        seed_shift = 0.03 * rng.standard_normal(5)
+        scene_shift = 0.2 * rng.standard_normal(40)
+        d = 0.05 + seed_shift[:, None] + scene_shift[None, :] + 0.05 * rng.standard_normal((5, 40))
+        a = [{f"s{j}": 0.0 for j in range(40)} for _ in range(5)]
+        b = [{f"s{j}": float(d[i, j]) for j in range(40)} for i in range(5)]
+        out = variance.crossed_interval(a, b)
+        covered += out["ci95"][0] <= 0.05 <= out["ci95"][1]
+        per_seed = d.mean(axis=1)
+        fixed = paired_t_interval(per_seed)
+        covered_fixed += fixed[0] <= 0.05 <= fixed[1]
+    assert 0.91 <= covered / trials <= 0.99
+    assert covered_fixed / trials < 0.8  # the scenes' own spread is not in it
+    # No scene effect at all: exactly the paired t over the seeds' means.
+    a = [{"x": 0.0, "y": 0.0} for _ in range(3)]
+    b = [{"x": v, "y": v} for v in (0.1, 0.2, 0.4)]
+    out = variance.crossed_interval(a, b)
+    assert out["df"] == 2 and out["se"] == pytest.approx(np.std([0.1, 0.2, 0.4], ddof=1) / math.sqrt(3))
+    with pytest.raises(ValueError, match="2 seeds"):
+        variance.crossed_interval(a[:1], b[:1])
+
+
+def paired_t_interval(x):
+    from scipy import stats
+
+    half = stats.t.ppf(0.975, len(x) - 1) * np.std(x, ddof=1) / math.sqrt(len(x))
+    return x.mean() - half, x.mean() + half

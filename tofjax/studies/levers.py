@@ -11,7 +11,8 @@ every source at 0). What changes is what is measured, never the training:
 - the weights: every run also keeps a moving average of its weights (decay config.ema_decay, its
   BatchNorm statistics averaged alike), scored beside the trained weights from the same run;
 - the statistic: beside the paired t over seeds (scenes held fixed, as the committed study's),
-  a two-level bootstrap over seeds and scenes together, for a claim about new scenes too.
+  an interval with seeds and scenes both random (variance.crossed_interval, a paired per-scene
+  analysis; the two-level bootstrap beside it), for a claim about new scenes too.
 
 Each design is a (weights, test scenes) pair. Its paired spread is the sd of the per-seed
 differences; for fewer scenes than the test set has, the variance is averaged over random
@@ -107,8 +108,8 @@ def compare(records: Sequence[dict], scenes: Sequence[str], *, reference: str, r
     """One comparison row - reference at every design, and its claim at the chosen one.
 
     Returns {"row", "reference", "seeds", "designs": [design_spread...], "chosen": {paired
-    statistics (paired.paired_difference) at the chosen design, "two_level": the seeds-and-scenes
-    bootstrap, "expected"}, "train_seconds": the median per cell (robust to a cell slowed by
+    statistics (paired.paired_difference) at the chosen design, "two_level": seeds and scenes
+    both random (variance.crossed_interval, with the two-level bootstrap beside it), "expected"}, "train_seconds": the median per cell (robust to a cell slowed by
     other work on the machine)}."""
     a, b = seed_cells(records, reference), seed_cells(records, row)
     seeds = sorted(set(a) & set(b))
@@ -119,8 +120,9 @@ def compare(records: Sequence[dict], scenes: Sequence[str], *, reference: str, r
                for w in WEIGHTS for J in (*test_sizes, None)]
     w = chosen["weights"]
     stats = paired.paired_difference([_score(r, w, metric) for r in other], [_score(r, w, metric) for r in ref])
-    two_level = variance.two_level_bootstrap([_per_scene(r, w, metric, scenes) for r in ref],
-                                             [_per_scene(r, w, metric, scenes) for r in other], bootstrap=bootstrap)
+    tables = ([_per_scene(r, w, metric, scenes) for r in ref], [_per_scene(r, w, metric, scenes) for r in other])
+    two_level = variance.crossed_interval(*tables)
+    two_level["bootstrap"] = variance.two_level_bootstrap(*tables, bootstrap=bootstrap)
     seconds = [r["train_seconds"] for r in (*ref, *other) if r.get("train_seconds")]
     return {"row": row, "reference": reference, "seeds": seeds, "metric": metric, "designs": designs,
             "chosen": {**stats, "weights": w, "two_level": two_level, "expected": expected},
@@ -179,18 +181,20 @@ def report_markdown(comparisons: Sequence[dict], committed: dict[str, dict], *, 
                        f"{_mm(2 * d['ci_half_width'])} | {_mm(d['detectable'])} |")
     out += ["", "## What the paired statistics support, claim by claim\n",
             f"At the chosen design ({chosen['weights']} weights, the whole test set). Paired t over seeds "
-            "(scenes held fixed) with Holm's adjustment over the family; the two-level bootstrap resamples "
-            "seeds and scenes together (an interval for new seeds *and* new scenes).\n",
-            "| comparison | expected (paper) | mean [95 % CI] (mm) | p (t) | Holm p | two-level [95 %] (mm) | "
-            "two-level p | verdict |",
+            "(scenes held fixed) with Holm's adjustment over the family: the verdict. *Seeds and scenes "
+            "random*: an interval for new seeds *and* new scenes (variance.crossed_interval, Satterthwaite "
+            "df); the two-level bootstrap beside it is narrower than it should be with 5 seeds (a percentile "
+            "bootstrap over 5 values).\n",
+            "| comparison | expected (paper) | mean [95 % CI] (mm) | p (t) | Holm p | seeds and scenes random "
+            "[95 %] (mm), p | two-level bootstrap [95 %] (mm) | verdict |",
             "|---|---|---|---|---|---|---|---|"]
     for c in comparisons:
         ch = c["chosen"]
         tl = ch["two_level"]
         out.append(f"| {c['row']} - {c['reference']} | {ch.get('expected') or '-'} | {_mm(ch['mean'])} "
                    f"[{_mm(ch['ci95'][0])}, {_mm(ch['ci95'][1])}] | {ch['p_t']:.2g} | {c['p_holm']:.2g} | "
-                   f"{_mm(tl['mean'])} [{_mm(tl['ci95'][0])}, {_mm(tl['ci95'][1])}] | {tl['p']:.2g} | "
-                   f"{c['verdict']} |")
+                   f"[{_mm(tl['ci95'][0])}, {_mm(tl['ci95'][1])}], p {tl['p']:.2g} | "
+                   f"[{_mm(tl['bootstrap']['ci95'][0])}, {_mm(tl['bootstrap']['ci95'][1])}] | {c['verdict']} |")
     out += ["", f"## Seeds that would detect a {_mm(effect)} mm difference\n",
             "At the chosen design's observed spread (paired.seeds_needed); cost = both rows' cells at "
             "the comparison's median training time per cell on this machine (2 cores), training only.\n",

@@ -485,3 +485,35 @@ def two_level_bootstrap(per_scene_a: Sequence[dict], per_scene_b: Sequence[dict]
     p = float(min(1.0, 2 * min(np.mean(means <= 0), np.mean(means >= 0))))
     return {"mean": mean, "se": float(means.std(ddof=1)), "ci95": np.percentile(means, [2.5, 97.5]).tolist(),
             "p": p, "seeds": n, "scenes": m}
+
+
+def crossed_interval(per_scene_a: Sequence[dict], per_scene_b: Sequence[dict], level: float = 0.95) -> dict:
+    """A paired difference b - a with seeds and scenes both random (a paired per-scene analysis):
+    per_scene_x[i] = {scene: score} of seed i, the same seeds and scenes in both rows.
+
+    d[i, j] = b - a for seed i of n and scene j of m is a two-way layout without replication.
+    From its mean squares (seeds MS_s, scenes MS_c, interaction MS_e) the variance of the mean
+    over new seeds and new scenes is (MS_s + MS_c - MS_e) / (n m), not below MS_s / (n m), the
+    paired t's over seeds with the scenes held fixed; the t quantile takes Satterthwaite's
+    degrees of freedom. Unlike a percentile bootstrap over a handful of seeds, it keeps the
+    t distribution's width at small n. Returns {"mean", "se", "df", "ci95", "p", "seeds",
+    "scenes", "ms": {"seeds", "scenes", "interaction"}}."""
+    scenes = sorted(per_scene_a[0])
+    if len(per_scene_a) != len(per_scene_b) or len(per_scene_a) < 2 or len(scenes) < 2:
+        raise ValueError("crossed_interval: need the same >= 2 seeds and >= 2 scenes in both rows")
+    d = np.array([[b[s] - a[s] for s in scenes] for a, b in zip(per_scene_a, per_scene_b)])  # (seeds, scenes)
+    n, m = d.shape
+    grand, by_seed, by_scene = d.mean(), d.mean(axis=1), d.mean(axis=0)
+    ms_s = m * float(np.sum((by_seed - grand) ** 2)) / (n - 1)
+    ms_c = n * float(np.sum((by_scene - grand) ** 2)) / (m - 1)
+    ms_e = float(np.sum((d - by_seed[:, None] - by_scene[None, :] + grand) ** 2)) / ((n - 1) * (m - 1))
+    combined = ms_s + ms_c - ms_e
+    if combined >= ms_s:
+        df = combined ** 2 / (ms_s ** 2 / (n - 1) + ms_c ** 2 / (m - 1) + ms_e ** 2 / ((n - 1) * (m - 1)))
+    else:  # (the scenes add nothing measurable: the paired t over seeds)
+        combined, df = ms_s, float(n - 1)
+    se = math.sqrt(combined / (n * m))
+    t = scipy_stats.t.ppf(1 - (1 - level) / 2, df)
+    p = float(2 * scipy_stats.t.sf(abs(grand) / se, df)) if se > 0 else (0.0 if grand != 0 else 1.0)
+    return {"mean": float(grand), "se": se, "df": float(df), "ci95": [float(grand - t * se), float(grand + t * se)],
+            "p": p, "seeds": n, "scenes": m, "ms": {"seeds": ms_s, "scenes": ms_c, "interaction": ms_e}}
