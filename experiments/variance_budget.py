@@ -144,12 +144,15 @@ def write_report(root: str, results: str, rows=("A", "F")) -> None:
         budgets = {m: variance.variance_budget(records, scenes, rows=rows, metric=m) for m in ("rmse", "rel")}
         # The moving average, where every cell has one: its own budget, and its paired effect on
         # each cell's score (the same training run scored twice).
+        # (The effect is over every cell of the machine, the vary=all ones too.)
         ema = None
         if all("ema" in r.get("by_weights", {}) for r in records):
-            averaged = variance.with_weights(records, "ema")
-            ema = {"budget": variance.variance_budget(averaged, scenes, rows=rows, metric="rmse"),
+            scored = [r for r in everything if r["machine"] == machine and "ema" in r.get("by_weights", {})]
+            averaged = variance.with_weights(scored, "ema")
+            ema = {"budget": variance.variance_budget(variance.with_weights(records, "ema"), scenes, rows=rows,
+                                                      metric="rmse"),
                    "effect": {row: paired.paired_difference([r["test"]["rmse"] for r in averaged if r["row"] == row],
-                                                            [r["test"]["rmse"] for r in records if r["row"] == row])
+                                                            [r["test"]["rmse"] for r in scored if r["row"] == row])
                               for row in rows}}
         # The base cell is the committed study's seed-0 cell (every source at seed 0, trained on
         # an Intel Xeon): on that machine its validation scores must be those, bit for bit.
@@ -257,6 +260,14 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
             all_ci = moved["variance_ci"]
             lines.append(f"| {w} | " + " | ".join(cells) + f" | {1000 * summed ** 0.5:.0f} | {1000 * moved['sd']:.0f} "
                          f"[{1000 * all_ci['ci'][0] ** 0.5:.0f}, {1000 * all_ci['ci'][1] ** 0.5:.0f}] (n {moved['n']}) |")
+        own = []
+        for w in levers.WEIGHTS:
+            for row in ("A", "F"):
+                v = variance.variance_ci([levers._score(r, w, "rmse") for r in levers.seed_cells(records, row).values()])
+                if v["sd"] is not None:
+                    own.append(f"{row} ({w}) {1000 * v['sd']:.0f} [{1000 * v['ci'][0] ** 0.5:.0f}, "
+                               f"{1000 * v['ci'][1] ** 0.5:.0f}] over {v['n']} seeds")
+        lines += ["", "A row's own test RMSE over the vary=all seeds, sd in mm [95 %]: " + "; ".join(own) + "."]
         text += lines
     with open(os.path.join(out, "tables.md"), "w", encoding="utf-8") as f_:
         f_.write("\n".join(text) + "\n")
