@@ -263,7 +263,7 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
         own = []
         for w in levers.WEIGHTS:
             for row in ("A", "F"):
-                v = variance.variance_ci([levers._score(r, w, "rmse") for r in levers.seed_cells(records, row).values()])
+                v = variance.variance_ci([levers.score(r, w, "rmse") for r in levers.seed_cells(records, row).values()])
                 if v["sd"] is not None:
                     own.append(f"{row} ({w}) {1000 * v['sd']:.0f} [{1000 * v['ci'][0] ** 0.5:.0f}, "
                                f"{1000 * v['ci'][1] ** 0.5:.0f}] over {v['n']} seeds")

@@ -47,11 +47,13 @@ def seed_cells(records: Sequence[dict], row: str) -> dict[int, dict]:
     return dict(sorted(out.items()))
 
 
-def _score(record: dict, weights: str, metric: str) -> float:
+def score(record: dict, weights: str, metric: str) -> float:
+    """A cell's test score with the given weights."""
     return float(variance.with_weights([record], weights)[0]["test"][metric])
 
 
-def _per_scene(record: dict, weights: str, metric: str, scenes: Sequence[str]) -> dict[str, float]:
+def per_scene(record: dict, weights: str, metric: str, scenes: Sequence[str]) -> dict[str, float]:
+    """{scene: mean test score of its records} with the given weights."""
     return variance.scene_means(variance.with_weights([record], weights)[0]["test_per_record"][metric], scenes)
 
 
@@ -69,13 +71,13 @@ def design_spread(ref: Sequence[dict], other: Sequence[dict], scenes: Sequence[s
         raise DataError(f"design_spread: need the same >= 2 seeds in both rows, have {n} and {len(other)}")
     all_scenes = sorted(set(scenes))
     if test_size is None or test_size >= len(all_scenes):
-        stats = paired.paired_difference([_score(r, weights, metric) for r in other],
-                                         [_score(r, weights, metric) for r in ref])
+        stats = paired.paired_difference([score(r, weights, metric) for r in other],
+                                         [score(r, weights, metric) for r in ref])
         mean, var = stats["mean"], stats["std"] ** 2
         size, differences = len(all_scenes), stats["differences"]
     else:
         rng = np.random.default_rng(seed)
-        tables = [(_per_scene(a, weights, metric, scenes), _per_scene(b, weights, metric, scenes))
+        tables = [(per_scene(a, weights, metric, scenes), per_scene(b, weights, metric, scenes))
                   for a, b in zip(ref, other)]
         means, variances = [], []
         for sub in variance.balanced_subsets(scenes, test_size, subsets, rng):
@@ -119,8 +121,8 @@ def compare(records: Sequence[dict], scenes: Sequence[str], *, reference: str, r
     designs = [design_spread(ref, other, scenes, weights=w, test_size=J, metric=metric)
                for w in WEIGHTS for J in (*test_sizes, None)]
     w = chosen["weights"]
-    stats = paired.paired_difference([_score(r, w, metric) for r in other], [_score(r, w, metric) for r in ref])
-    tables = ([_per_scene(r, w, metric, scenes) for r in ref], [_per_scene(r, w, metric, scenes) for r in other])
+    stats = paired.paired_difference([score(r, w, metric) for r in other], [score(r, w, metric) for r in ref])
+    tables = ([per_scene(r, w, metric, scenes) for r in ref], [per_scene(r, w, metric, scenes) for r in other])
     two_level = variance.crossed_interval(*tables)
     two_level["bootstrap"] = variance.two_level_bootstrap(*tables, bootstrap=bootstrap)
     seconds = [r["train_seconds"] for r in (*ref, *other) if r.get("train_seconds")]
