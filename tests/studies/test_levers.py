@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from tofjax.errors import DataError
-from tofjax.studies import levers, variance
+from tofjax.studies import levers
 
 KINDS = ["corridor", "hall", "stairs", "courtyard"]
 SCENES = [f"seq{i:03d}_{k}" for i, k in enumerate(KINDS * 10)]
