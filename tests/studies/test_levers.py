@@ -5,16 +5,16 @@ direction and a null one is not, and the runner writes its tables from committed
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import os
 
 import numpy as np
 import pytest
 
 from tofjax.errors import DataError
 from tofjax.studies import levers
+
+from budget_files import write_budget_files
 
 KINDS = ["corridor", "hall", "stairs", "courtyard"]
 SCENES = [f"seq{i:03d}_{k}" for i, k in enumerate(KINDS * 10)]
@@ -93,12 +93,8 @@ def test_the_design_is_chosen_on_the_budget_and_a_planted_effect_is_claimed():
                        chosen=chosen)
 
 
-def test_the_runner_writes_the_lever_study_from_committed_records(tmp_path, monkeypatch):
-    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    spec = importlib.util.spec_from_file_location("variance_budget", os.path.join(repo, "experiments",
-                                                                                 "variance_budget.py"))
-    runner = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(runner)
+def test_the_runner_writes_the_lever_study_from_committed_records(tmp_path, budget_runner):
+    runner = budget_runner
     plan = runner.plan(["init"], 3, 0, all_seeds=2)
     assert plan == [("none", 0), ("all", 1), ("all", 2), ("init", 1), ("init", 2)]
     results, root = tmp_path / "results", tmp_path / "root"
@@ -106,14 +102,7 @@ def test_the_runner_writes_the_lever_study_from_committed_records(tmp_path, monk
     for r in records[2:]:  # (an init source, for the budget: seeds 1..4 of the same planted cells)
         if r["source"] == "all":
             records.append({**r, "source": "init", "seed": r["seed"]})
-    for r in records:
-        path = results / "cells" / "amd-epyc" / r["source"] / r["row"] / f"seed_{r['seed']}.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(r))
-    split = {"test": [{"rgb_name": f"{s}/color/{f:06d}.png", "gt_name": "x", "guide_name": "x"}
-                      for s in SCENES for f in range(FRAMES)], "train": [], "val": []}
-    (root / "data" / "test_large").mkdir(parents=True)
-    (root / "data" / "test_large" / "split.json").write_text(json.dumps(split))
+    write_budget_files(results, root, {"amd-epyc": records}, SCENES, FRAMES)
     runner.write_levers(str(root), str(results), str(tmp_path / "levers"))
     md = (tmp_path / "levers" / "tables.md").read_text()
     assert "| F - A | before: committed study, model | 5 | 4 | 111 |" in md  # the committed study's F - A

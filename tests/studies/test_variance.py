@@ -13,6 +13,8 @@ import pytest
 from tofjax.errors import DataError
 from tofjax.studies import variance
 
+from budget_files import write_budget_files
+
 SCENES = [f"seq{i:03d}_{k}" for i, k in enumerate(["corridor", "hall", "stairs", "courtyard"] * 10)]
 FRAMES = 3
 
@@ -161,18 +163,12 @@ def test_a_budget_sweep_cell_keeps_its_seeds_per_record_scores_and_both_weights(
                            "--config.write_missing_data=false", "--config.weights=ema"]) == 2
 
 
-def test_the_budget_runner_plans_a_useful_order_and_reports_from_committed_records(tmp_path, monkeypatch):
+def test_the_budget_runner_plans_a_useful_order_and_reports_from_committed_records(tmp_path, budget_runner):
     """experiments/variance_budget.py: the base cell first, the floor, then replicate r of every
     source; `report` writes budget.{md,json,png} from the cell records alone (planted here)."""
-    import importlib.util
     import json
-    import os
 
-    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    spec = importlib.util.spec_from_file_location("variance_budget", os.path.join(repo, "experiments",
-                                                                                 "variance_budget.py"))
-    runner = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(runner)
+    runner = budget_runner
     assert runner.plan(["init", "data_order"], 3, 1) == [("none", 0), ("none", 1), ("init", 1), ("data_order", 1),
                                                          ("init", 2), ("data_order", 2)]
     results, root = tmp_path / "results", tmp_path / "root"
@@ -180,17 +176,12 @@ def test_the_budget_runner_plans_a_useful_order_and_reports_from_committed_recor
     # The same base and init cells again on another kind of machine, each score moved a little.
     other = [{**r, "test": {**r["test"], "rmse": r["test"]["rmse"] + 0.01 * (-1) ** i}}
              for i, r in enumerate(records) if r["source"] in ("none", "init") and r["seed"] <= 1]
-    for machine, group in (("intel-xeon-processor", records), ("amd-epyc", other)):
-        for r in group:
-            r = {**r, "by_weights": {"ema": {k: r[k] for k in ("test", "test_per_record", "validation",
-                                                                "validation_per_record")}}}
-            path = results / "cells" / machine / r["source"] / r["row"] / f"seed_{r['seed']}.json"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(r))
-    split = {"test": [{"rgb_name": f"{s}/color/{f:06d}.png", "gt_name": "x", "guide_name": "x"}
-                      for s in SCENES for f in range(FRAMES)], "train": [], "val": []}
-    (root / "data" / "test_large").mkdir(parents=True)
-    (root / "data" / "test_large" / "split.json").write_text(json.dumps(split))
+    def with_ema(group):
+        return [{**r, "by_weights": {"ema": {k: r[k] for k in ("test", "test_per_record", "validation",
+                                                                "validation_per_record")}}} for r in group]
+
+    write_budget_files(results, root, {"intel-xeon-processor": with_ema(records), "amd-epyc": with_ema(other)},
+                       SCENES, FRAMES)
     runner.write_report(str(root), str(results))
     md = (results / "budget.md").read_text()
     assert "| data_order | 12 |" in md and "The moving average of the weights" in md

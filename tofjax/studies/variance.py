@@ -195,7 +195,8 @@ def across_machines(records: Sequence[dict], metric: str = "rmse", weights: str 
     rows = sorted({k[1] for k in keys})
     if len(rows) == 2:
         a, b = rows
-        both = sorted({(src, seed) for src, row, seed in keys if (src, b, seed) in set(keys) and (src, a, seed) in set(keys)})
+        have = set(keys)
+        both = sorted({(src, seed) for src, _, seed in keys if (src, a, seed) in have and (src, b, seed) in have})
         out["pairs_of_rows"] = [{"cell": f"{src}/seed_{seed}", "rows": [a, b],
                                  "change": (by[(m2, src, b, seed)] - by[(m2, src, a, seed)])
                                  - (by[(m1, src, b, seed)] - by[(m1, src, a, seed)])} for src, seed in both]
