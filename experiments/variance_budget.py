@@ -20,6 +20,8 @@ exported as compact records into the results folder, to be committed as they com
 from __future__ import annotations
 
 import argparse
+import glob
+import json
 import os
 import subprocess
 import sys
@@ -95,8 +97,6 @@ COMMITTED = os.path.join(REPO, "experiments", "results", "ablation_reference_ini
 
 def committed_reference(rows=("A", "F")) -> dict:
     """The committed study's paired F - A under ToF&Visual (every source moved, 4 test scenes)."""
-    import json
-
     with open(COMMITTED, encoding="utf-8") as f:
         study = json.load(f)
     row = next(r for r in study["rows"] if r["row"] == rows[1])
@@ -109,8 +109,6 @@ def write_report(root: str, results: str, rows=("A", "F")) -> None:
     """budget.json / budget.md / budget.png in `results` from its committed cell records: one
     budget per machine kind that has the base cells (cells pair only on one kind), and the same
     cells across machine kinds (the rounding of float32 as a source of its own)."""
-    import json
-
     from tofjax.studies import paired, variance
 
     everything = variance.load_records(results)
@@ -119,23 +117,28 @@ def write_report(root: str, results: str, rows=("A", "F")) -> None:
     across = {w: variance.across_machines(everything, metric="rmse", weights=w) for w in ("model", "ema")}
     out = {"machines": {}, "across_machines": across, "reference": {k: v for k, v in ref.items() if k != "cells"}}
     text = ["# Variance budget: rows A and F (tables written by experiments/variance_budget.py report)\n"]
-    if across["model"]["cells"]:
-        m1, m2 = across["model"]["machines"]
+    for pair, pair_ema in zip(across["model"]["pairs"], across["ema"]["pairs"]):
+        m1, m2 = pair["machines"]
         text += [f"## The same cells on two kinds of machine: {m1} and {m2}\n",
-                 "Every seed the same; only the CPU (its vector ISA, so float32's rounding) differs. "
-                 f"Test RMSE, {m2} minus {m1}, mm:\n",
+                 "Every seed the same; only the machine (its CPU, so the code XLA generates and float32's "
+                 f"rounding) differs. Test RMSE, {m2} minus {m1}, mm:\n",
                  "| cell | trained weights | moving average | bit-identical |", "|---|---|---|---|"]
-        for c, e in zip(across["model"]["cells"], across["ema"]["cells"]):
+        for c, e in zip(pair["cells"], pair_ema["cells"]):
             text.append(f"| {c['cell']} | {1000 * c['difference']:+.1f} | {1000 * e['difference']:+.1f} | "
                         f"{'yes' if c['bit_identical'] else 'no'} |")
-        for w, label in (("model", "trained weights"), ("ema", "moving average")):
-            sd = across[w]["sd_cell"]
-            text.append(f"\nSpread of one cell's score from the machine alone ({label}): sd {1000 * sd['sd']:.0f} mm "
-                        f"[{1000 * sd['ci'][0]:.0f}, {1000 * sd['ci'][1]:.0f}] over {sd['n']} pairs.")
-            for p in across[w].get("pairs_of_rows", []):
-                text.append(f"- {p['rows'][1]} - {p['rows'][0]} of {p['cell']} moves by {1000 * p['change']:+.1f} mm "
-                            f"from {m1} to {m2} ({label}).")
         text.append("")
+        for p, label in ((pair, "trained weights"), (pair_ema, "moving average")):
+            for change in p["pairs_of_rows"]:
+                text.append(f"- {change['rows'][1]} - {change['rows'][0]} of {change['cell']} moves by "
+                            f"{1000 * change['change']:+.1f} mm from {m1} to {m2} ({label}).")
+        text.append("")
+    for w, label in (("model", "trained weights"), ("ema", "moving average")):
+        sd = across[w]["sd_cell"]
+        if sd is not None:
+            text.append(f"Spread of one cell's score from the machine alone ({label}), pooled over every cell trained "
+                        f"on more than one kind: sd {1000 * sd['sd']:.0f} mm [{1000 * sd['ci'][0]:.0f}, "
+                        f"{1000 * sd['ci'][1]:.0f}], {sd['n']} degrees of freedom.")
+    text.append("")
     main_machine = None
     for machine in variance.machines(everything):
         records = [r for r in everything if r["machine"] == machine and r["source"] != variance.ALL]
@@ -194,8 +197,6 @@ LEVERS = os.path.join(REPO, "experiments", "results", "ablation_levers")
 def write_levers(root: str, results: str, out: str, reference: str = "A", effect: float = 0.05) -> None:
     """The lever study (tofjax/studies/levers.py): every row with vary=all cells against the
     reference row, at the design the budget's cells chose; tables.md / study.json / study.png."""
-    import json
-
     from tofjax.studies import levers, variance
 
     everything = variance.load_records(results)
@@ -306,8 +307,19 @@ def main(argv=None) -> int:
     # are kept per machine, and a step is done when this machine's records are in.
     from tofjax.studies import variance
 
-    machine = variance.machine_slug(cpu_model())
+    from tofjax import cpu_flags
+
+    machine = variance.machine_slug(cpu_model(), cpu_flags.host_report())
     print(f"machine: {machine}", flush=True)
+    # The committed records of this machine pair with new cells only from the same code generator.
+    installed = cpu_flags.host_report().rsplit("jaxlib ", 1)[-1]
+    for path in sorted(glob.glob(os.path.join(a.results, "cells", machine, "*", "*", "seed_*.json"))):
+        with open(path, encoding="utf-8") as f:
+            release = variance.record_jaxlib(json.load(f))
+        if release != installed:
+            print(f"{path}: trained with jaxlib {release}, this is {installed}; new cells would not pair with it "
+                  "(pass another --results)", file=sys.stderr)
+            return 2
     steps = plan(sources, a.replicates, a.floor, a.all_seeds)
     for i, (vary, seed) in enumerate(steps, 1):
         if a.stop_after_minutes and time.time() - t0 > 60 * a.stop_after_minutes:

@@ -198,16 +198,36 @@ def test_the_budget_runner_plans_a_useful_order_and_reports_from_committed_recor
 def test_records_are_kept_per_machine_and_do_not_mix():
     assert variance.machine_slug("Intel(R) Xeon(R) Processor") == "intel-xeon-processor"
     assert variance.machine_slug("AMD EPYC") == "amd-epyc" and variance.machine_slug(None) == "unknown"
+    # The model name does not fix the generated code: the family and model, and a cap, go in too.
+    zen2 = "AMD EPYC (AuthenticAMD family 23 model 49), 2 cores; vector ISA: avx2 fma; XLA may use: AVX2 " \
+           "(no --xla_cpu_max_isa cap); jaxlib 0.10.2"
+    zen5 = "AMD EPYC (AuthenticAMD family 26 model 2), 2 cores; vector ISA: avx2 fma avx512f; XLA may use: " \
+           "SSE4_2, AVX, AVX2 (--xla_cpu_max_isa=AVX2); jaxlib 0.10.2"
+    assert variance.machine_slug("AMD EPYC", zen2) == "amd-epyc-f23m49"
+    assert variance.machine_slug("AMD EPYC", zen5) == "amd-epyc-f26m2-max-avx2"
     cell = {"provenance": {"train": [{"cpu": "AMD EPYC 7B13"}]}}
     assert variance.record_machine(cell) == "amd-epyc-7b13"
+    cell["provenance"]["train"][0].update(cpu_isa=zen2, libraries={"jaxlib": "0.10.2"})
+    assert variance.record_machine(cell) == "amd-epyc-7b13-f23m49" and variance.record_jaxlib(cell) == "0.10.2"
+    scenes = [s for s in SCENES for _ in range(FRAMES)]
     records = [{**r, "machine": m} for r in _records()[:4] for m in ("a", "b")]
     with pytest.raises(DataError, match="several machines"):
-        variance.variance_budget(records, [s for s in SCENES for _ in range(FRAMES)])
+        variance.variance_budget(records, scenes)
+    releases = [{**r, "provenance": {"train": [{"libraries": {"jaxlib": v}}]}}
+                for r in _records() for v in ("0.10.2", "0.11.0")]
+    with pytest.raises(DataError, match="several jaxlib releases"):
+        variance.variance_budget(releases, scenes)
+    # Three kinds: every two with cells in common are compared; the spread pools every cell.
+    records += [{**r, "machine": "c", "test": {**r["test"], "rmse": r["test"]["rmse"] + 0.03}} for r in _records()[:4]]
     for r in records:
         r["by_weights"] = {}
     across = variance.across_machines(records)
-    assert [c["bit_identical"] for c in across["cells"]] == [True] * 4  # the same numbers on both
-    assert across["sd_cell"]["sd"] == 0.0 and len(across["pairs_of_rows"]) == 2
+    assert [p["machines"] for p in across["pairs"]] == [["a", "b"], ["a", "c"], ["b", "c"]]
+    assert [c["bit_identical"] for c in across["pairs"][0]["cells"]] == [True] * 4  # the same numbers on a, b
+    assert all(c["difference"] == pytest.approx(0.03) for c in across["pairs"][1]["cells"])
+    assert len(across["pairs"][0]["pairs_of_rows"]) == 2
+    # Per cell (x, x, x + 0.03): within-cell SS 2 * 0.03^2 / 3 on 2 df; 4 cells.
+    assert across["sd_cell"]["n"] == 8 and across["sd_cell"]["sd"] == pytest.approx(0.03 / math.sqrt(3))
 
 
 def test_the_crossed_interval_covers_seeds_and_scenes_at_its_level():

@@ -63,17 +63,35 @@ RECORD_FILE = "cell_record.json"
 
 # -- the per-cell records --
 
-def machine_slug(cpu: str | None) -> str:
-    """A folder name for a CPU model ("Intel(R) Xeon(R) Processor" -> "intel-xeon-processor").
-    Float32 results round by the vector ISA, so the records are kept per machine kind."""
+def machine_slug(cpu: str | None, cpu_isa: str | None = None) -> str:
+    """A folder name for a kind of machine: the CPU's model name, and where `cpu_isa` (the line of
+    tofjax.cpu_flags.host_report) is known, its family and model and any --xla_cpu_max_isa cap
+    ("AMD EPYC" + "... family 23 model 49 ..." -> "amd-epyc-f23m49").
+
+    Float32 results round by the code XLA generates for the host, and the model name alone does not
+    fix that: one "AMD EPYC" of family 23 and one of family 26 capped to AVX2 train the same cell
+    to test RMSEs 37 mm apart. Records of one slug are expected to repeat bit for bit."""
     text = re.sub(r"\((r|tm)\)", "", (cpu or "unknown").lower())
-    return re.sub(r"[^a-z0-9]+", "-", text).strip("-") or "unknown"
+    slug = re.sub(r"[^a-z0-9]+", "-", text).strip("-") or "unknown"
+    found = re.search(r"family (\w+) model (\w+)", cpu_isa or "")
+    if found:
+        slug += f"-f{found.group(1)}m{found.group(2)}"
+    cap = re.search(r"--xla_cpu_max_isa=(\w+)", cpu_isa or "")
+    if cap:
+        slug += f"-max-{cap.group(1).lower()}"
+    return slug
 
 
 def record_machine(cell: dict) -> str:
     """The machine_slug of the CPU a cell trained on (its train provenance)."""
     train = cell.get("provenance", {}).get("train") or [{}]
-    return machine_slug(train[0].get("cpu"))
+    return machine_slug(train[0].get("cpu"), train[0].get("cpu_isa"))
+
+
+def record_jaxlib(cell: dict) -> str:
+    """The jaxlib a cell trained with (its code generator, so its rounding, with the machine's)."""
+    train = cell.get("provenance", {}).get("train") or [{}]
+    return train[0].get("libraries", {}).get("jaxlib", "unknown")
 
 
 def cell_record(cell: dict, source: str, protocol: str = "tof_visual") -> dict:
@@ -160,46 +178,59 @@ def machines(records: Sequence[dict]) -> list[str]:
 
 
 def one_machine(records: Sequence[dict], what: str) -> None:
-    """Refuse (one line) records trained on several kinds of machine where they must pair."""
+    """Refuse (one line) records trained on several kinds of machine, or with several jaxlib
+    releases (another code generator), where they must pair."""
     found = machines(records)
     if len(found) > 1:
         raise DataError(f"{what}: records from several machines ({', '.join(found)}); float32 rounds by the "
                         "CPU's vector ISA, so pass one machine's records")
+    releases = sorted({record_jaxlib(r) for r in records})
+    if len(releases) > 1:
+        raise DataError(f"{what}: records trained with several jaxlib releases ({', '.join(releases)}); "
+                        "they round differently, so pass one release's records")
 
 
 def across_machines(records: Sequence[dict], metric: str = "rmse", weights: str = "model") -> dict:
-    """The same cell (source, row, seed: every seed the same) trained on two kinds of machine.
+    """The same cell (source, row, seed: every seed the same) trained on several kinds of machine.
 
-    Returns {"machines": [m1, m2], "cells": [{"cell", "difference": m2 - m1 score, "bit_identical"}],
-    "sd_cell": the spread one cell's score has from the machine alone, sqrt(mean d^2 / 2), with
-    its chi-square interval (d = the difference of two independent draws of the rounding, its
-    mean zero by symmetry), "pairs_of_rows": the change of the paired difference b - a from m1 to
-    m2 where both rows of a cell are on both machines}."""
+    Returns {"machines": every kind found, "pairs": for each two kinds m1 < m2 with cells in common,
+    {"machines": [m1, m2], "cells": [{"cell", "difference": m2 - m1 score, "bit_identical"}],
+    "pairs_of_rows": the change of the paired difference b - a from m1 to m2, for every two rows
+    b > a of a cell that are on both}, "sd_cell": the spread one cell's score has from the machine
+    alone, pooled over every cell on two or more kinds (each kind an independent draw of the
+    rounding: the within-cell variance, k - 1 degrees of freedom for a cell on k kinds), with its
+    chi-square interval}."""
     found = machines(records)
-    if len(found) < 2:
-        return {"machines": found, "cells": [], "sd_cell": None}
-    m1, m2 = found[:2]
-    by = {}
+    out = {"machines": found, "metric": metric, "weights": weights, "pairs": [], "sd_cell": None}
+    by: dict[tuple, dict] = {}
     for r in with_weights(records, weights):
-        by[(r["machine"], r["source"], r["row"], r["seed"])] = r["test"][metric]
-    keys = sorted({k[1:] for k in by if k[0] == m1} & {k[1:] for k in by if k[0] == m2})
-    cells = [{"cell": f"{src}/{row}/seed_{seed}", "difference": by[(m2, src, row, seed)] - by[(m1, src, row, seed)],
-              "bit_identical": by[(m2, src, row, seed)] == by[(m1, src, row, seed)]} for src, row, seed in keys]
-    out = {"machines": [m1, m2], "metric": metric, "weights": weights, "cells": cells, "sd_cell": None}
-    d = np.array([c["difference"] for c in cells])
-    if len(d):
-        n = len(d)
-        ms = float(np.mean(d ** 2)) / 2
-        lo_q, hi_q = scipy_stats.chi2.ppf([0.975, 0.025], n)
-        out["sd_cell"] = {"n": n, "sd": math.sqrt(ms), "ci": [math.sqrt(n * ms / lo_q), math.sqrt(n * ms / hi_q)]}
-    rows = sorted({k[1] for k in keys})
-    if len(rows) == 2:
-        a, b = rows
-        have = set(keys)
-        both = sorted({(src, seed) for src, _, seed in keys if (src, a, seed) in have and (src, b, seed) in have})
-        out["pairs_of_rows"] = [{"cell": f"{src}/seed_{seed}", "rows": [a, b],
-                                 "change": (by[(m2, src, b, seed)] - by[(m2, src, a, seed)])
-                                 - (by[(m1, src, b, seed)] - by[(m1, src, a, seed)])} for src, seed in both]
+        by.setdefault((r["source"], r["row"], r["seed"]), {})[r["machine"]] = r["test"][metric]
+    for i, m1 in enumerate(found):
+        for m2 in found[i + 1:]:
+            keys = sorted(k for k, v in by.items() if m1 in v and m2 in v)
+            if not keys:
+                continue
+            cells = [{"cell": "{}/{}/seed_{}".format(*k), "difference": by[k][m2] - by[k][m1],
+                      "bit_identical": by[k][m2] == by[k][m1]} for k in keys]
+            have = set(keys)
+            rows_of = {}
+            for src, row, seed in keys:
+                rows_of.setdefault((src, seed), []).append(row)
+            changes = [{"cell": f"{src}/seed_{seed}", "rows": [a, b],
+                        "change": (by[(src, b, seed)][m2] - by[(src, a, seed)][m2])
+                        - (by[(src, b, seed)][m1] - by[(src, a, seed)][m1])}
+                       for (src, seed), rows in sorted(rows_of.items()) for a in sorted(rows) for b in sorted(rows)
+                       if a < b and (src, a, seed) in have and (src, b, seed) in have]
+            out["pairs"].append({"machines": [m1, m2], "cells": cells, "pairs_of_rows": changes})
+    ss, df = 0.0, 0
+    for v in by.values():
+        if len(v) > 1:
+            x = np.array(list(v.values()))
+            ss += float(np.sum((x - x.mean()) ** 2))
+            df += len(x) - 1
+    if df:
+        lo_q, hi_q = scipy_stats.chi2.ppf([0.975, 0.025], df)
+        out["sd_cell"] = {"n": df, "sd": math.sqrt(ss / df), "ci": [math.sqrt(ss / lo_q), math.sqrt(ss / hi_q)]}
     return out
 
 
