@@ -15,6 +15,10 @@ seed 0) of both rows, the floor's replicate(s), then replicate 1 of every source
 every source, ... Each step is one `tofjax sweep` over ROOT/<source>/ (resumable: a finished cell
 is skipped, an interrupted one resumes from its checkpoint); after each, the finished cells are
 exported as compact records into the results folder, to be committed as they come.
+
+`run --train_steps 640` trains cells twice as long (the same schedule in epochs) under
+ROOT/steps_640/ and keeps their records in RESULTS/steps_640/: the seeds-against-steps lever
+(`--rows A,F --sources= --floor 0 --all_seeds 2`: 3 seeds of 640 steps against 5 of 320).
 """
 
 from __future__ import annotations
@@ -40,6 +44,15 @@ RESULTS = os.path.join(REPO, "experiments", "results", "variance_budget")
 EMA_DECAY = 0.99
 TEST_SET = dict(sequences=42, frames=12, height=48, width=64, seed=1, test_sequences=40, val_sequences=1,
                 balance_kinds=True)
+
+
+# The study's training length (experiments/configs/sweeps/ablation.py: 8 epochs of 40 steps).
+STUDY_EPOCHS, STUDY_STEPS = 8, 320
+
+
+def steps_folder(folder: str, train_steps: int) -> str:
+    """Where cells of another training length than the study's live, beside its own."""
+    return folder if train_steps == STUDY_STEPS else os.path.join(folder, f"steps_{train_steps}")
 
 
 def cpu_model() -> str:
@@ -288,10 +301,14 @@ def main(argv=None) -> int:
     p.add_argument("--floor", type=int, default=1, help="extra replicates of the base cell")
     p.add_argument("--all_seeds", type=int, default=4,
                    help="seeds 1..N of vary=all (the lever study's cells; the base cell is seed 0)")
+    p.add_argument("--train_steps", type=int, default=STUDY_STEPS,
+                   help="steps per cell; another length than the study's trains under ROOT/steps_<N> and keeps "
+                        "its records in RESULTS/steps_<N>")
     p.add_argument("--stop_after_minutes", type=float, default=0.0, help="start no step after this (0: no limit)")
     a = p.parse_args(argv)
     if a.what == "export":
-        print(f"{export(a.root, a.results)} cell records in {a.results}/cells")
+        results = steps_folder(a.results, a.train_steps)
+        print(f"{export(steps_folder(a.root, a.train_steps), results)} cell records in {results}/cells")
         return 0
     if a.what == "report":
         write_report(a.root, a.results)
@@ -300,26 +317,34 @@ def main(argv=None) -> int:
         make_data(a.root)  # (the test set's scene names; written again where missing, bit for bit)
         write_levers(a.root, a.results, a.levers)
         return 0
-    t0 = time.time()
-    train, test = make_data(a.root)
-    sources = [s for s in a.sources.split(",") if s]
-    # Float32 rounds by the CPU's vector ISA, so cells pair only on one kind of machine: records
-    # are kept per machine, and a step is done when this machine's records are in.
-    from tofjax.studies import variance
-
+    # Another training length (the seeds-against-steps lever) trains and keeps its cells apart.
+    sweeps, results, extra = a.root, a.results, []
+    if a.train_steps != STUDY_STEPS:
+        if a.train_steps % STUDY_EPOCHS:
+            print(f"--train_steps: {a.train_steps} is not a multiple of the study's {STUDY_EPOCHS} epochs",
+                  file=sys.stderr)
+            return 2
+        sweeps, results = steps_folder(a.root, a.train_steps), steps_folder(a.results, a.train_steps)
+        extra = [f"--config.train.steps_per_epoch={a.train_steps // STUDY_EPOCHS}"]
+    # Float32 rounds by the code XLA generates for the CPU, so cells pair only on one kind of
+    # machine: records are kept per machine, and a step is done when this machine's records are in.
     from tofjax import cpu_flags
+    from tofjax.studies import variance
 
     machine = variance.machine_slug(cpu_model(), cpu_flags.host_report())
     print(f"machine: {machine}", flush=True)
     # The committed records of this machine pair with new cells only from the same code generator.
     installed = cpu_flags.host_report().rsplit("jaxlib ", 1)[-1]
-    for path in sorted(glob.glob(os.path.join(a.results, "cells", machine, "*", "*", "seed_*.json"))):
+    for path in sorted(glob.glob(os.path.join(results, "cells", machine, "*", "*", "seed_*.json"))):
         with open(path, encoding="utf-8") as f:
             release = variance.record_jaxlib(json.load(f))
         if release != installed:
             print(f"{path}: trained with jaxlib {release}, this is {installed}; new cells would not pair with it "
                   "(pass another --results)", file=sys.stderr)
             return 2
+    t0 = time.time()
+    train, test = make_data(a.root)
+    sources = [s for s in a.sources.split(",") if s]
     steps = plan(sources, a.replicates, a.floor, a.all_seeds)
     for i, (vary, seed) in enumerate(steps, 1):
         if a.stop_after_minutes and time.time() - t0 > 60 * a.stop_after_minutes:
@@ -327,16 +352,16 @@ def main(argv=None) -> int:
             break
         # A fresh checkout has the committed records, not the sweep's workdirs: train only the rest.
         rows = [row for row in a.rows.split(",")
-                if not os.path.exists(os.path.join(a.results, "cells", machine, vary, row, f"seed_{seed}.json"))]
+                if not os.path.exists(os.path.join(results, "cells", machine, vary, row, f"seed_{seed}.json"))]
         if not rows:
             print(f"[{i}/{len(steps)}] vary={vary} seed={seed}: committed records, skipped", flush=True)
             continue
         print(f"[{i}/{len(steps)}] vary={vary} seed={seed} rows {','.join(rows)}", flush=True)
-        proc = subprocess.run(sweep_command(a.root, vary, seed, ",".join(rows), train, test), cwd=REPO)
+        proc = subprocess.run(sweep_command(sweeps, vary, seed, ",".join(rows), train, test) + extra, cwd=REPO)
         if proc.returncode != 0:
             print(f"tofjax sweep exited {proc.returncode} at vary={vary} seed={seed}", file=sys.stderr)
             return proc.returncode
-        print(f"  {export(a.root, a.results)} cell records exported", flush=True)
+        print(f"  {export(sweeps, results)} cell records exported", flush=True)
     return 0
 
 

@@ -6,6 +6,7 @@ without per-record scores is refused in one line."""
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -264,3 +265,24 @@ def paired_t_interval(x):
 
     half = stats.t.ppf(0.975, len(x) - 1) * np.std(x, ddof=1) / math.sqrt(len(x))
     return x.mean() - half, x.mean() + half
+
+
+def test_the_budget_runner_keeps_another_length_apart_and_refuses_before_writing(tmp_path, budget_runner):
+    """--train_steps other than the study's 320 trains under ROOT/steps_<N>, its records in
+    RESULTS/steps_<N>; a length off the epoch grid, or this machine's records from another jaxlib,
+    is refused in one line before any data is written."""
+    import json
+
+    from tofjax import cpu_flags
+    from tofjax.studies import provenance
+
+    runner = budget_runner
+    assert runner.steps_folder("res", 320) == "res" and runner.steps_folder("res", 640) == os.path.join("res", "steps_640")
+    root, results = tmp_path / "root", tmp_path / "results"
+    assert runner.main(["run", "--root", str(root), "--results", str(results), "--train_steps", "100"]) == 2
+    machine = variance.machine_slug(provenance.cpu_model(), cpu_flags.host_report())
+    old = results / "steps_640" / "cells" / machine / "all" / "A" / "seed_1.json"
+    old.parent.mkdir(parents=True)
+    old.write_text(json.dumps({"provenance": {"train": [{"libraries": {"jaxlib": "0.0.1"}}]}}))
+    assert runner.main(["run", "--root", str(root), "--results", str(results), "--train_steps", "640"]) == 2
+    assert not root.exists()
