@@ -222,8 +222,11 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
     # The design is chosen on the budget's cells of that machine (of another where it has none).
     budgets = None
     for m in sorted(counts, key=lambda m: m != machine):
-        budget_only = [r for r in everything if r["machine"] == m and r["source"] != variance.ALL]
-        if {r["row"] for r in budget_only if r["source"] == "none" and r["seed"] == 0} == {"A", "F"}:
+        budget_only = [r for r in everything if r["machine"] == m and r["source"] != variance.ALL
+                       and r["row"] in ("A", "F")]
+        # (A budget: the base cells of A and F and replicates of at least one source.)
+        if ({r["row"] for r in budget_only if r["source"] == "none" and r["seed"] == 0} == {"A", "F"}
+                and any(r["source"] != variance.FLOOR for r in budget_only)):
             budgets = {w: variance.variance_budget(variance.with_weights(budget_only, w), scenes, metric="rmse")
                        for w in levers.WEIGHTS}
             chosen = {**levers.choose_design(budgets), "budget_machine": m}
@@ -239,9 +242,20 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
     comparisons = levers.claims([levers.compare(records, scenes, reference=reference, row=row, chosen=chosen,
                                                 expected=committed.get(row, {}).get("expected"))
                                  for row in rows])
+    # The seeds-against-steps lever: F - A at other training lengths, on the same machine.
+    by_length = {STUDY_STEPS: records}
+    for folder in sorted(glob.glob(os.path.join(results, "steps_*"))):
+        longer = [r for r in variance.load_records(folder) if r["machine"] == machine]
+        if longer:
+            by_length[int(os.path.basename(folder).split("_", 1)[1])] = longer
+    against = None
+    if len(by_length) > 1:
+        against = {w: levers.seeds_against_steps(by_length, scenes, reference=reference, row="F", weights=w,
+                                                 effect=effect) for w in levers.WEIGHTS}
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "study.json"), "w", encoding="utf-8") as f:
         json.dump({"machine": machine, "chosen": chosen, "reference": reference, "comparisons": comparisons,
+                   "seeds_against_steps": against,
                    "seeds_for": {c["row"]: levers.seeds_for(effect, c) for c in comparisons},
                    "committed": {row: committed[row] for row in rows if row in committed},
                    "cells": sorted(f"{r['source']}/{r['row']}/seed_{r['seed']}" for r in records)}, f, indent=1)
@@ -283,6 +297,12 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
                                f"{1000 * v['ci'][1] ** 0.5:.0f}] over {v['n']} seeds")
         lines += ["", "A row's own test RMSE over the vary=all seeds, sd in mm [95 %]: " + "; ".join(own) + "."]
         text += lines
+    if against is not None:
+        text += ["", "## Seeds against steps: F - A at other training lengths\n",
+                 f"Cells of {machine}, every source at the cell's seed, the whole test set; a longer cell is the "
+                 "same schedule in epochs with more steps per epoch. Training seconds are this machine's medians.\n"]
+        for w in levers.WEIGHTS:
+            text += [f"{w} weights{' (chosen)' if w == chosen['weights'] else ''}:\n", levers.steps_markdown(against[w])]
     with open(os.path.join(out, "tables.md"), "w", encoding="utf-8") as f_:
         f_.write("\n".join(text) + "\n")
     levers.save_figure(comparisons, committed, os.path.join(out, "study.png"))

@@ -93,6 +93,33 @@ def test_the_design_is_chosen_on_the_budget_and_a_planted_effect_is_claimed():
                        chosen=chosen)
 
 
+def _timed(records, seconds):
+    return [{**r, "train_seconds": seconds} for r in records]
+
+
+def test_seeds_against_steps_weighs_the_spread_by_the_cost_of_a_seed():
+    """The longer cells win where their variance per seed, over the shorter's, is below the cost
+    ratio (here 450 / 900 s = 0.5); planted far below, at and far above."""
+    short = _timed(_cells(-0.1, sd_seed=0.1, sd_scene=0.01, seeds=30), 450.0)
+    for sd_long, verdict in ((0.02, "the longer cells"), (0.3, "the shorter cells")):
+        long_ = _timed(_cells(-0.1, sd_seed=sd_long, sd_scene=0.01, seeds=30, rng_seed=2), 900.0)
+        out = levers.seeds_against_steps({320: short, 640: long_}, PER_RECORD, reference="A", row="F",
+                                         weights="model")
+        d320, d640 = out["designs"]
+        assert (d320["steps"], d640["steps"], d320["n"], d640["n"]) == (320, 640, 30, 30)
+        assert out["variance_ratio"]["ratio"] == pytest.approx((d640["std"] / d320["std"]) ** 2)
+        assert out["break_even"] == pytest.approx(0.5) and out["verdict"] == verdict
+        assert d640["cpu_hours_for_effect"] == pytest.approx(2 * d640["seeds_for_effect"] * 900 / 3600)
+        assert d320["row_scores"]["F"] - d320["row_scores"]["A"] == pytest.approx(d320["mean"])
+    few = levers.seeds_against_steps({320: short[:10], 640: long_[:6]}, PER_RECORD, reference="A", row="F",
+                                     weights="model")
+    assert few["designs"][1]["n"] == 3 and few["variance_ratio"]["df"] == [2, 4]
+    md = levers.steps_markdown(few)
+    assert "| 3 x 640 steps |" in md and "| 5 x 320 steps |" in md and "F on 2 and 4 df" in md
+    with pytest.raises(DataError, match="common seed"):
+        levers.seeds_against_steps({640: long_[:2]}, PER_RECORD, reference="A", row="F", weights="model")
+
+
 def test_the_runner_writes_the_lever_study_from_committed_records(tmp_path, budget_runner):
     runner = budget_runner
     plan = runner.plan(["init"], 3, 0, all_seeds=2)
@@ -103,6 +130,10 @@ def test_the_runner_writes_the_lever_study_from_committed_records(tmp_path, budg
         if r["source"] == "all":
             records.append({**r, "source": "init", "seed": r["seed"]})
     write_budget_files(results, root, {"amd-epyc": records}, SCENES, FRAMES)
+    # Three seeds of twice the steps, on the same machine (and one on another, left out).
+    longer = _timed(_cells(-0.05, sd_seed=0.02, sd_scene=0.05, seeds=3, rng_seed=3), 900.0)
+    write_budget_files(results / "steps_640", tmp_path / "unused", {"amd-epyc": longer, "other": longer[:2]},
+                       SCENES, FRAMES)
     runner.write_levers(str(root), str(results), str(tmp_path / "levers"))
     md = (tmp_path / "levers" / "tables.md").read_text()
     assert "| F - A | before: committed study, model | 5 | 4 | 111 |" in md  # the committed study's F - A
@@ -111,3 +142,6 @@ def test_the_runner_writes_the_lever_study_from_committed_records(tmp_path, budg
     assert study["comparisons"][0]["seeds"] == [0, 1, 2, 3, 4] and study["chosen"]["weights"] in levers.WEIGHTS
     assert study["machine"] == study["chosen"]["budget_machine"] == "amd-epyc"
     assert (tmp_path / "levers" / "study.png").stat().st_size > 0
+    against = study["seeds_against_steps"]["model"]
+    assert [(d["steps"], d["n"]) for d in against["designs"]] == [(320, 5), (640, 3)]
+    assert "## Seeds against steps" in md and "| 3 x 640 steps |" in md

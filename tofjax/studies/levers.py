@@ -152,6 +152,80 @@ def seeds_for(effect: float, comparison: dict) -> dict:
             "cpu_hours": None if n is None or sec is None else 2 * n * sec / 3600.0}
 
 
+def seeds_against_steps(by_length: dict[int, Sequence[dict]], scenes: Sequence[str], *, reference: str, row: str,
+                        weights: str, effect: float = 0.05, metric: str = "rmse") -> dict:
+    """The split of a training budget between seeds and steps: row - reference trained at several
+    lengths (the same design otherwise, the whole test set), each length's paired spread, and
+    what it costs to detect `effect` (metres) at that spread.
+
+    by_length: {train steps per cell: that length's records (vary=all, the base cell as seed 0)}.
+    Returns {"row", "reference", "weights", "designs": per length {"steps", "seeds", paired
+    statistics ("n", "mean", "std", "ci95", "detectable"), "train_seconds" (median per cell),
+    "seeds_for_effect", "cpu_hours_for_effect" (both rows), "row_scores": {row: mean score}},
+    "variance_ratio": for the two first lengths, var(longer) / var(shorter) with its 95 % F
+    interval (the lengths' seeds taken as independent: they share only their initial draws),
+    "break_even": the ratio below which the longer cells detect more per CPU-hour (the cost of
+    a seed, shorter over longer: the detectable difference at a fixed budget goes as
+    sd x sqrt(cost per seed)), and "verdict": which length the interval favours, if either}."""
+    designs = []
+    for steps, records in sorted(by_length.items()):
+        a, b = seed_cells(records, reference), seed_cells(records, row)
+        seeds = sorted(set(a) & set(b))
+        if len(seeds) < 2:
+            raise DataError(f"seeds_against_steps: {steps} steps: {len(seeds)} common seed(s) of {row} and "
+                            f"{reference}; need 2 or more")
+        ref, other = [a[s] for s in seeds], [b[s] for s in seeds]
+        stats = paired.paired_difference([score(r, weights, metric) for r in other],
+                                         [score(r, weights, metric) for r in ref])
+        seconds = [r["train_seconds"] for r in (*ref, *other) if r.get("train_seconds")]
+        sec = float(np.median(seconds)) if seconds else None
+        n_effect = paired.seeds_needed(effect, stats["std"]) if stats["std"] else None
+        designs.append({"steps": steps, "seeds": seeds, **{k: stats[k] for k in ("n", "mean", "std", "ci95",
+                                                                                 "detectable")},
+                        "train_seconds": sec, "seeds_for_effect": n_effect,
+                        "cpu_hours_for_effect": None if n_effect is None or sec is None else 2 * n_effect * sec / 3600,
+                        "row_scores": {r: float(np.mean([score(x, weights, metric) for x in cells]))
+                                       for r, cells in ((reference, ref), (row, other))}})
+    out = {"row": row, "reference": reference, "weights": weights, "metric": metric, "effect": effect,
+           "designs": designs, "variance_ratio": None, "break_even": None, "verdict": None}
+    if len(designs) >= 2 and designs[0]["std"] and designs[1]["std"] is not None:
+        short, long_ = designs[0], designs[1]
+        ratio = (long_["std"] / short["std"]) ** 2
+        df_long, df_short = long_["n"] - 1, short["n"] - 1
+        lo, hi = (ratio / scipy_stats.f.ppf(q, df_long, df_short) for q in (0.975, 0.025))
+        out["variance_ratio"] = {"ratio": ratio, "ci95": [float(lo), float(hi)], "df": [df_long, df_short]}
+        if short["train_seconds"] and long_["train_seconds"]:
+            be = out["break_even"] = short["train_seconds"] / long_["train_seconds"]
+            out["verdict"] = ("the longer cells" if hi < be else "the shorter cells" if lo > be
+                              else "not distinguishable at these seeds")
+    return out
+
+
+def steps_markdown(result: dict) -> str:
+    """The seeds-against-steps table of seeds_against_steps."""
+    r, ref = result["row"], result["reference"]
+    out = [f"| cells | {r} - {ref} mean [95 % CI] (mm) | sd of differences (mm) | detectable (mm) | "
+           f"{ref} / {r} RMSE (mm) | training per cell (s) | seeds for {_mm(result['effect'])} mm | "
+           "CPU-hours for it |", "|---|---|---|---|---|---|---|---|"]
+    for d in result["designs"]:
+        scores = " / ".join(_mm(d["row_scores"][k]) for k in (ref, r))
+        hours = d["cpu_hours_for_effect"]
+        out.append(f"| {d['n']} x {d['steps']} steps | {_mm(d['mean'])} [{_mm(d['ci95'][0])}, {_mm(d['ci95'][1])}] | "
+                   f"{_mm(d['std'])} | {_mm(d['detectable'])} | {scores} | "
+                   f"{'-' if d['train_seconds'] is None else format(d['train_seconds'], '.0f')} | "
+                   f"{d['seeds_for_effect'] or '-'} | {'-' if hours is None else format(hours, '.1f')} |")
+    v = result["variance_ratio"]
+    if v is not None:
+        lengths = [d["steps"] for d in result["designs"][:2]]
+        out += ["", f"Variance of the paired difference per seed, {lengths[1]} over {lengths[0]} steps: "
+                f"{v['ratio']:.2f} [{v['ci95'][0]:.2f}, {v['ci95'][1]:.2f}] (95 %, F on {v['df'][0]} and "
+                f"{v['df'][1]} df)."
+                + ("" if result["break_even"] is None else
+                   f" The longer cells detect more per CPU-hour where the ratio is below {result['break_even']:.2f} "
+                   f"(the cost of a seed, short over long). More per CPU-hour: {result['verdict']}.")]
+    return "\n".join(out) + "\n"
+
+
 def _mm(x: float | None) -> str:
     return "-" if x is None else f"{1000 * x:.0f}"
 
