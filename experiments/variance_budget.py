@@ -242,6 +242,23 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
     comparisons = levers.claims([levers.compare(records, scenes, reference=reference, row=row, chosen=chosen,
                                                 expected=committed.get(row, {}).get("expected"))
                                  for row in rows])
+    # The same comparisons on every other machine with cells of them: a study of its own each.
+    elsewhere = {}
+    for m in sorted(counts):
+        if m == machine:
+            continue
+        mine = [r for r in everything if r["machine"] == m]
+        theirs = [row for row in rows
+                  if len(set(levers.seed_cells(mine, reference)) & set(levers.seed_cells(mine, row))) >= 2]
+        if theirs:
+            elsewhere[m] = levers.claims([levers.compare(mine, scenes, reference=reference, row=row, chosen=chosen,
+                                                         expected=committed.get(row, {}).get("expected"))
+                                          for row in theirs])
+    between = []
+    for c in comparisons:
+        same = {m: x for m, cs in elsewhere.items() for x in cs if x["row"] == c["row"]}
+        if same:
+            between.append(levers.between_machines({machine: c, **same}, c["row"]))
     # The seeds-against-steps lever: F - A at other training lengths, on the same machine.
     by_length = {STUDY_STEPS: records}
     for folder in sorted(glob.glob(os.path.join(results, "steps_*"))):
@@ -255,7 +272,7 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "study.json"), "w", encoding="utf-8") as f:
         json.dump({"machine": machine, "chosen": chosen, "reference": reference, "comparisons": comparisons,
-                   "seeds_against_steps": against,
+                   "seeds_against_steps": against, "elsewhere": elsewhere, "between_machines": between,
                    "seeds_for": {c["row"]: levers.seeds_for(effect, c) for c in comparisons},
                    "committed": {row: committed[row] for row in rows if row in committed},
                    "cells": sorted(f"{r['source']}/{r['row']}/seed_{r['seed']}" for r in records)}, f, indent=1)
@@ -265,8 +282,10 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
             + f" -> **{chosen['weights']}** weights, the whole test set.\n",
             levers.report_markdown(comparisons, committed, chosen=chosen, effect=effect)]
     # Do the sources add? The budget's per-source spreads of F - A against the spread with every
-    # source moved at once (the vary=all cells), both on the whole test set.
-    f = next((c for c in comparisons if c["row"] == "F"), None)
+    # source moved at once (the vary=all cells), both on the whole test set and the budget's machine.
+    budget_machine = chosen["budget_machine"]
+    on_budget_machine = comparisons if budget_machine == machine else elsewhere.get(budget_machine, [])
+    f = next((c for c in on_budget_machine if c["row"] == "F"), None)
     if f is not None:
         lines = ["", "## Do the sources add?\n",
                  f"sd of F - A over the budget's replicates of one source ({chosen['budget_machine']}), and over "
@@ -291,12 +310,22 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
         own = []
         for w in levers.WEIGHTS:
             for row in ("A", "F"):
-                v = variance.variance_ci([levers.score(r, w, "rmse") for r in levers.seed_cells(records, row).values()])
+                v = variance.variance_ci([levers.score(r, w, "rmse") for r in levers.seed_cells(
+                    [x for x in everything if x["machine"] == budget_machine], row).values()])
                 if v["sd"] is not None:
                     own.append(f"{row} ({w}) {1000 * v['sd']:.0f} [{1000 * v['ci'][0] ** 0.5:.0f}, "
                                f"{1000 * v['ci'][1] ** 0.5:.0f}] over {v['n']} seeds")
-        lines += ["", "A row's own test RMSE over the vary=all seeds, sd in mm [95 %]: " + "; ".join(own) + "."]
+        lines += ["", f"A row's own test RMSE over the vary=all seeds of {budget_machine}, sd in mm [95 %]: "
+                  + "; ".join(own) + "."]
         text += lines
+    for m, cs in elsewhere.items():
+        text += ["", f"## The same comparisons on {m}, from its own cells\n",
+                 levers.report_markdown(cs, committed, chosen=chosen, effect=effect)]
+    if between:
+        text += ["", "## Each comparison on several kinds of machine\n",
+                 "At the chosen design; each machine's per-seed differences paired within it. The shift is "
+                 "Welch's, the pooled interval a paired t over every machine's differences.\n",
+                 levers.machines_markdown(between, reference)]
     if against is not None:
         text += ["", "## Seeds against steps: F - A at other training lengths\n",
                  f"Cells of {machine}, every source at the cell's seed, the whole test set; a longer cell is the "

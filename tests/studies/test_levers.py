@@ -120,6 +120,20 @@ def test_seeds_against_steps_weighs_the_spread_by_the_cost_of_a_seed():
         levers.seeds_against_steps({640: long_[:2]}, PER_RECORD, reference="A", row="F", weights="model")
 
 
+def test_between_machines_compares_each_machines_own_pairs_and_pools_them():
+    def chosen(d):
+        return {"chosen": {"n": len(d), "mean": float(np.mean(d)), "std": float(np.std(d, ddof=1)), "differences": d}}
+
+    out = levers.between_machines({"b": chosen([0.2, 0.3, 0.4]), "a": chosen([0.1, 0.2, 0.3])}, "F")
+    sh = out["shift"]
+    # Equal spreads (sd 0.1) and sizes: Welch's df is 2 (n - 1) = 4, its se sqrt(2 x 0.01 / 3).
+    assert sh["machines"] == ["a", "b"] and sh["mean"] == pytest.approx(0.1) and sh["df"] == pytest.approx(4.0)
+    half = 2.7764451 * math.sqrt(2 * 0.01 / 3)
+    assert sh["ci95"] == pytest.approx([0.1 - half, 0.1 + half])
+    assert out["pooled"]["n"] == 6 and out["pooled"]["mean"] == pytest.approx(0.25)
+    assert "| F - A | a: 200 (100), 3; b: 300 (100), 3 |" in levers.machines_markdown([out], "A")
+
+
 def test_the_runner_writes_the_lever_study_from_committed_records(tmp_path, budget_runner):
     runner = budget_runner
     plan = runner.plan(["init"], 3, 0, all_seeds=2)
@@ -129,18 +143,30 @@ def test_the_runner_writes_the_lever_study_from_committed_records(tmp_path, budg
     for r in records[2:]:  # (an init source, for the budget: seeds 1..4 of the same planted cells)
         if r["source"] == "all":
             records.append({**r, "source": "init", "seed": r["seed"]})
-    write_budget_files(results, root, {"amd-epyc": records}, SCENES, FRAMES)
-    # Three seeds of twice the steps, on the same machine (and one on another, left out).
+    # The study's machine: the most vary=all cells (rows A, D, F), but no budget of its own.
+    big = _cells(-0.05, sd_seed=0.03, sd_scene=0.05, seeds=5, rng_seed=4)
+    big += [{**r, "row": "D"} for r in _cells(-0.02, sd_seed=0.03, sd_scene=0.05, seeds=5, rng_seed=5)
+            if r["row"] == "F"]
+    write_budget_files(results, root, {"amd-epyc": records, "big": big}, SCENES, FRAMES)
+    # Three seeds of twice the steps, on the study's machine (and two on another, left out).
     longer = _timed(_cells(-0.05, sd_seed=0.02, sd_scene=0.05, seeds=3, rng_seed=3), 900.0)
-    write_budget_files(results / "steps_640", tmp_path / "unused", {"amd-epyc": longer, "other": longer[:2]},
+    write_budget_files(results / "steps_640", tmp_path / "unused", {"big": longer, "other": longer[:2]},
                        SCENES, FRAMES)
     runner.write_levers(str(root), str(results), str(tmp_path / "levers"))
     md = (tmp_path / "levers" / "tables.md").read_text()
     assert "| F - A | before: committed study, model | 5 | 4 | 111 |" in md  # the committed study's F - A
     assert "## Do the sources add?" in md and "| model | 16 [9, 45] (n 5) | 16 |" in md
     study = json.loads((tmp_path / "levers" / "study.json").read_text())
+    assert [c["row"] for c in study["comparisons"]] == ["D", "F"]
     assert study["comparisons"][0]["seeds"] == [0, 1, 2, 3, 4] and study["chosen"]["weights"] in levers.WEIGHTS
-    assert study["machine"] == study["chosen"]["budget_machine"] == "amd-epyc"
+    # The design is chosen on the machine with a budget; its F - A is a study of its own, and the
+    # two machines' F - A are compared.
+    assert study["machine"] == "big" and study["chosen"]["budget_machine"] == "amd-epyc"
+    assert [c["row"] for c in study["elsewhere"]["amd-epyc"]] == ["F"]
+    between = study["between_machines"]
+    assert [b["row"] for b in between] == ["F"] and between[0]["pooled"]["n"] == 10
+    assert between[0]["shift"]["machines"] == ["amd-epyc", "big"]
+    assert "## The same comparisons on amd-epyc, from its own cells" in md and "| F - A | amd-epyc: " in md
     assert (tmp_path / "levers" / "study.png").stat().st_size > 0
     against = study["seeds_against_steps"]["model"]
     assert [(d["steps"], d["n"]) for d in against["designs"]] == [(320, 5), (640, 3)]

@@ -152,6 +152,49 @@ def seeds_for(effect: float, comparison: dict) -> dict:
             "cpu_hours": None if n is None or sec is None else 2 * n * sec / 3600.0}
 
 
+def between_machines(by_machine: dict[str, dict], row: str) -> dict:
+    """One comparison (row - reference, at the chosen design) studied on several kinds of machine,
+    each on its own cells: by_machine {machine: compare() result}.
+
+    A machine's cells are a study of their own (the rounding scrambles a run, so two machines'
+    seeds are independent draws). Returns {"row", "machines": {m: {"n", "mean", "std"}}, "shift":
+    for the first two, the mean of the second minus the first with Welch's 95 % interval and p
+    (does the machine move the comparison?), "pooled": paired.paired_difference statistics of
+    every machine's per-seed differences together (valid where the shift is not distinguishable
+    from zero; the pooled sd then carries any shift as noise)}."""
+    per = {m: c["chosen"] for m, c in sorted(by_machine.items())}
+    out = {"row": row, "machines": {m: {"n": ch["n"], "mean": ch["mean"], "std": ch["std"]} for m, ch in per.items()},
+           "shift": None, "pooled": None}
+    names = list(per)
+    if len(names) >= 2:
+        a, b = (np.asarray(per[m]["differences"], np.float64) for m in names[:2])
+        va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+        se = math.sqrt(va + vb)
+        df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1)) if se > 0 else float("inf")
+        shift = float(b.mean() - a.mean())
+        half = float(scipy_stats.t.ppf(1 - paired.ALPHA / 2, df) * se)
+        p = float(2 * scipy_stats.t.sf(abs(shift) / se, df)) if se > 0 else (0.0 if shift else 1.0)
+        out["shift"] = {"machines": names[:2], "mean": shift, "ci95": [shift - half, shift + half], "df": df, "p": p}
+        everything = [d for m in names for d in per[m]["differences"]]
+        pooled = paired.paired_difference(everything, [0.0] * len(everything))
+        out["pooled"] = {k: pooled[k] for k in ("n", "mean", "std", "ci95", "p_t", "detectable")}
+    return out
+
+
+def machines_markdown(results: Sequence[dict], reference: str) -> str:
+    """The between_machines table, one line per comparison."""
+    out = ["| comparison | per machine: mean (sd), n, mm | shift between machines [95 %] (mm), p | "
+           "pooled mean [95 %] (mm), p, n |", "|---|---|---|---|"]
+    for r in results:
+        per = "; ".join(f"{m}: {_mm(v['mean'])} ({_mm(v['std'])}), {v['n']}" for m, v in r["machines"].items())
+        sh, po = r["shift"], r["pooled"]
+        shift = "-" if sh is None else f"{_mm(sh['mean'])} [{_mm(sh['ci95'][0])}, {_mm(sh['ci95'][1])}], p {sh['p']:.2g}"
+        pooled = "-" if po is None else (f"{_mm(po['mean'])} [{_mm(po['ci95'][0])}, {_mm(po['ci95'][1])}], "
+                                         f"p {po['p_t']:.2g}, {po['n']}")
+        out.append(f"| {r['row']} - {reference} | {per} | {shift} | {pooled} |")
+    return "\n".join(out) + "\n"
+
+
 def seeds_against_steps(by_length: dict[int, Sequence[dict]], scenes: Sequence[str], *, reference: str, row: str,
                         weights: str, effect: float = 0.05, metric: str = "rmse") -> dict:
     """The split of a training budget between seeds and steps: row - reference trained at several
