@@ -27,6 +27,7 @@ import argparse
 import glob
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -320,7 +321,7 @@ def write_levers(root: str, results: str, out: str, reference: str = "A", effect
         text += lines
     for m, cs in elsewhere.items():
         text += ["", f"## The same comparisons on {m}, from its own cells\n",
-                 levers.report_markdown(cs, committed, chosen=chosen, effect=effect)]
+                 re.sub(r"(?m)^## ", "### ", levers.report_markdown(cs, committed, chosen=chosen, effect=effect))]
     if between:
         text += ["", "## Each comparison on several kinds of machine\n",
                  "At the chosen design; each machine's per-seed differences paired within it. The shift is "
