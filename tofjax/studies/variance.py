@@ -212,7 +212,6 @@ def across_machines(records: Sequence[dict], metric: str = "rmse", weights: str 
                 continue
             cells = [{"cell": "{}/{}/seed_{}".format(*k), "difference": by[k][m2] - by[k][m1],
                       "bit_identical": by[k][m2] == by[k][m1]} for k in keys]
-            have = set(keys)
             rows_of = {}
             for src, row, seed in keys:
                 rows_of.setdefault((src, seed), []).append(row)
@@ -220,7 +219,7 @@ def across_machines(records: Sequence[dict], metric: str = "rmse", weights: str 
                         "change": (by[(src, b, seed)][m2] - by[(src, a, seed)][m2])
                         - (by[(src, b, seed)][m1] - by[(src, a, seed)][m1])}
                        for (src, seed), rows in sorted(rows_of.items()) for a in sorted(rows) for b in sorted(rows)
-                       if a < b and (src, a, seed) in have and (src, b, seed) in have]
+                       if a < b]
             out["pairs"].append({"machines": [m1, m2], "cells": cells, "pairs_of_rows": changes})
     ss, df = 0.0, 0
     for v in by.values():
