@@ -332,7 +332,7 @@ def save_figure(comparisons: Sequence[dict], committed: dict[str, dict], path: s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 3.4))
+    fig, ax = plt.subplots(figsize=(7, 3.8))
     width = 0.8 / (1 + len(comparisons[0]["designs"]))
     for i, c in enumerate(comparisons):
         bars = [("before (committed)", committed.get(c["row"], {}).get("detectable"))]
@@ -343,7 +343,7 @@ def save_figure(comparisons: Sequence[dict], committed: dict[str, dict], path: s
     ax.axhline(50, color="k", lw=0.8, ls="--")
     ax.set_xticks(range(len(comparisons)), [f"{c['row']} - {c['reference']}" for c in comparisons])
     ax.set_ylabel("detectable RMSE difference (mm)")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.1))  # (below: clear of the bars)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
