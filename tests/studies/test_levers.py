@@ -99,7 +99,7 @@ def _timed(records, seconds):
 
 def test_seeds_against_steps_weighs_the_spread_by_the_cost_of_a_seed():
     """The longer cells win where their variance per seed, over the shorter's, is below the cost
-    ratio (here 450 / 900 s = 0.5); planted far below, at and far above."""
+    ratio (their steps: 320 / 640 = 0.5); planted far below and far above."""
     short = _timed(_cells(-0.1, sd_seed=0.1, sd_scene=0.01, seeds=30), 450.0)
     for sd_long, verdict in ((0.02, "the longer cells"), (0.3, "the shorter cells")):
         long_ = _timed(_cells(-0.1, sd_seed=sd_long, sd_scene=0.01, seeds=30, rng_seed=2), 900.0)
@@ -109,7 +109,8 @@ def test_seeds_against_steps_weighs_the_spread_by_the_cost_of_a_seed():
         assert (d320["steps"], d640["steps"], d320["n"], d640["n"]) == (320, 640, 30, 30)
         assert out["variance_ratio"]["ratio"] == pytest.approx((d640["std"] / d320["std"]) ** 2)
         assert out["break_even"] == pytest.approx(0.5) and out["verdict"] == verdict
-        assert d640["cpu_hours_for_effect"] == pytest.approx(2 * d640["seeds_for_effect"] * 900 / 3600)
+        # (costed at the short cells' time per step: 450 s / 320 steps)
+        assert d640["cpu_hours_for_effect"] == pytest.approx(2 * d640["seeds_for_effect"] * 640 * 450 / 320 / 3600)
         assert d320["row_scores"]["F"] - d320["row_scores"]["A"] == pytest.approx(d320["mean"])
     few = levers.seeds_against_steps({320: short[:10], 640: long_[:6]}, PER_RECORD, reference="A", row="F",
                                      weights="model")

@@ -203,13 +203,15 @@ def seeds_against_steps(by_length: dict[int, Sequence[dict]], scenes: Sequence[s
 
     by_length: {train steps per cell: that length's records (vary=all, the base cell as seed 0)}.
     Returns {"row", "reference", "weights", "designs": per length {"steps", "seeds", paired
-    statistics ("n", "mean", "std", "ci95", "detectable"), "train_seconds" (median per cell),
-    "seeds_for_effect", "cpu_hours_for_effect" (both rows), "row_scores": {row: mean score}},
+    statistics ("n", "mean", "std", "ci95", "detectable"), "train_seconds" (median per cell, as
+    measured), "seeds_for_effect", "cpu_hours_for_effect" (both rows' cells, at the shortest
+    length's median time per step), "row_scores": {row: mean score}},
     "variance_ratio": for the two first lengths, var(longer) / var(shorter) with its 95 % F
     interval (the lengths' seeds taken as independent: they share only their initial draws),
-    "break_even": the ratio below which the longer cells detect more per CPU-hour (the cost of
-    a seed, shorter over longer: the detectable difference at a fixed budget goes as
-    sd x sqrt(cost per seed)), and "verdict": which length the interval favours, if either}."""
+    "break_even": the ratio below which the longer cells detect more per unit of compute (the
+    cost of a seed, shorter over longer, i.e. the ratio of their steps: the detectable difference
+    at a fixed budget goes as sd x sqrt(cost per seed)), and "verdict": which length the
+    interval favours, if either}."""
     designs = []
     for steps, records in sorted(by_length.items()):
         a, b = seed_cells(records, reference), seed_cells(records, row)
@@ -226,9 +228,13 @@ def seeds_against_steps(by_length: dict[int, Sequence[dict]], scenes: Sequence[s
         designs.append({"steps": steps, "seeds": seeds, **{k: stats[k] for k in ("n", "mean", "std", "ci95",
                                                                                  "detectable")},
                         "train_seconds": sec, "seeds_for_effect": n_effect,
-                        "cpu_hours_for_effect": None if n_effect is None or sec is None else 2 * n_effect * sec / 3600,
                         "row_scores": {r: float(np.mean([score(x, weights, metric) for x in cells]))
                                        for r, cells in ((reference, ref), (row, other))}})
+    # The cost at the shortest length's time per step (see break_even below), both rows' cells.
+    per_step = designs[0]["train_seconds"] / designs[0]["steps"] if designs[0]["train_seconds"] else None
+    for d in designs:
+        n = d["seeds_for_effect"]
+        d["cpu_hours_for_effect"] = None if n is None or per_step is None else 2 * n * d["steps"] * per_step / 3600
     out = {"row": row, "reference": reference, "weights": weights, "metric": metric, "effect": effect,
            "designs": designs, "variance_ratio": None, "break_even": None, "verdict": None}
     if len(designs) >= 2 and designs[0]["std"] and designs[1]["std"] is not None:
@@ -237,10 +243,11 @@ def seeds_against_steps(by_length: dict[int, Sequence[dict]], scenes: Sequence[s
         df_long, df_short = long_["n"] - 1, short["n"] - 1
         lo, hi = (ratio / scipy_stats.f.ppf(q, df_long, df_short) for q in (0.975, 0.025))
         out["variance_ratio"] = {"ratio": ratio, "ci95": [float(lo), float(hi)], "df": [df_long, df_short]}
-        if short["train_seconds"] and long_["train_seconds"]:
-            be = out["break_even"] = short["train_seconds"] / long_["train_seconds"]
-            out["verdict"] = ("the longer cells" if hi < be else "the shorter cells" if lo > be
-                              else "not distinguishable at these seeds")
+        # Every step does the same work, so a seed costs in proportion to its steps (wall times on a
+        # shared machine drift from cell to cell and would bias the split).
+        be = out["break_even"] = short["steps"] / long_["steps"]
+        out["verdict"] = ("the longer cells" if hi < be else "the shorter cells" if lo > be
+                          else "not distinguishable at these seeds")
     return out
 
 
@@ -249,7 +256,7 @@ def steps_markdown(result: dict) -> str:
     r, ref = result["row"], result["reference"]
     out = [f"| cells | {r} - {ref} mean [95 % CI] (mm) | sd of differences (mm) | detectable (mm) | "
            f"{ref} / {r} RMSE (mm) | training per cell (s) | seeds for {_mm(result['effect'])} mm | "
-           "CPU-hours for it |", "|---|---|---|---|---|---|---|---|"]
+           "CPU-hours for it (at the shortest cells' time per step) |", "|---|---|---|---|---|---|---|---|"]
     for d in result["designs"]:
         scores = " / ".join(_mm(d["row_scores"][k]) for k in (ref, r))
         hours = d["cpu_hours_for_effect"]
@@ -264,8 +271,9 @@ def steps_markdown(result: dict) -> str:
                 f"{v['ratio']:.2f} [{v['ci95'][0]:.2f}, {v['ci95'][1]:.2f}] (95 %, F on {v['df'][0]} and "
                 f"{v['df'][1]} df)."
                 + ("" if result["break_even"] is None else
-                   f" The longer cells detect more per CPU-hour where the ratio is below {result['break_even']:.2f} "
-                   f"(the cost of a seed, short over long). More per CPU-hour: {result['verdict']}.")]
+                   f" The longer cells detect more per unit of compute where the ratio is below "
+                   f"{result['break_even']:.2f} (the steps of a seed, short over long). More per unit of compute: "
+                   f"{result['verdict']}.")]
     return "\n".join(out) + "\n"
 
 
