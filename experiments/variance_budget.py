@@ -381,10 +381,12 @@ def main(argv=None) -> int:
     from tofjax import cpu_flags
     from tofjax.studies import variance
 
+    from importlib import metadata
+
     machine = variance.machine_slug(cpu_model(), cpu_flags.host_report())
     print(f"machine: {machine}", flush=True)
     # The committed records of this machine pair with new cells only from the same code generator.
-    installed = cpu_flags.host_report().rsplit("jaxlib ", 1)[-1]
+    installed = metadata.version("jaxlib")
     for path in sorted(glob.glob(os.path.join(results, "cells", machine, "*", "*", "seed_*.json"))):
         with open(path, encoding="utf-8") as f:
             release = variance.record_jaxlib(json.load(f))

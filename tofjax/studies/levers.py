@@ -168,13 +168,10 @@ def between_machines(by_machine: dict[str, dict], row: str) -> dict:
     names = list(per)
     if len(names) >= 2:
         a, b = (np.asarray(per[m]["differences"], np.float64) for m in names[:2])
-        va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
-        se = math.sqrt(va + vb)
-        df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1)) if se > 0 else float("inf")
-        shift = float(b.mean() - a.mean())
-        half = float(scipy_stats.t.ppf(1 - paired.ALPHA / 2, df) * se)
-        p = float(2 * scipy_stats.t.sf(abs(shift) / se, df)) if se > 0 else (0.0 if shift else 1.0)
-        out["shift"] = {"machines": names[:2], "mean": shift, "ci95": [shift - half, shift + half], "df": df, "p": p}
+        welch = scipy_stats.ttest_ind(b, a, equal_var=False)
+        ci = welch.confidence_interval(1 - paired.ALPHA)
+        out["shift"] = {"machines": names[:2], "mean": float(b.mean() - a.mean()), "ci95": [float(ci.low), float(ci.high)],
+                        "df": float(welch.df), "p": float(welch.pvalue)}
         everything = [d for m in names for d in per[m]["differences"]]
         pooled = paired.paired_difference(everything, [0.0] * len(everything))
         out["pooled"] = {k: pooled[k] for k in ("n", "mean", "std", "ci95", "p_t", "detectable")}
