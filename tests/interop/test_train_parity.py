@@ -69,3 +69,34 @@ def test_train_step_bad_input_is_one_line(shared_dir, tmp_path, capsys):
                         "--train-step", str(bogus)])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.count("\n") == 0 and "not a train-step fixture" in err and "ts.npz" in err
+
+
+def test_own_spread_widens_a_tolerance_and_its_ceiling_refuses(fixture_files):
+    """tofjax's own float32 spread: 4 x spread where it exceeds 4 x the reference's error; a
+    spread above the ceiling fails the tensor whatever its error; no spread, no change."""
+    ts, ref64 = fixture_files
+    loss, grads, stats, params = _as_tofjax_output(ts, ref64)
+    name, other = "encoder.rgbd_fusion2.0.ca.fc.0.weight", "decoder.dep_dec0.0.weight"
+    scale = float(np.abs(ref64[f"grad/{name}"]).max())
+    own = 1e-2  # of the tensor's largest value: 4e-2 allowed, 10x 4 x the reference's 4.3e-4
+    spread = {name: np.full_like(grads[name], own * scale)}
+    off = lambda f: dict(grads, **{name: ref64[f"grad/{name}"] * f})   # noqa: E731
+    rows = lambda g, s: {(r.kind, r.name): r for r in train_parity.judge(ts, ref64, loss, g, stats, params, s)}  # noqa: E731
+    assert not rows(off(1.01), None)[("grad", name)].ok                 # the reference's rule alone
+    widened = rows(off(1.01), spread)[("grad", name)]
+    assert widened.ok and widened.tolerance == pytest.approx(4 * own)
+    assert not rows(off(1.05), spread)[("grad", name)].ok               # beyond 4 x spread
+    assert rows(off(1.01), spread)[("grad", other)].tolerance == rows(off(1.01), None)[("grad", other)].tolerance
+    too_wide = {name: np.full_like(grads[name], 2 * train_parity.OWN_SPREAD_CEILING * scale)}
+    refused = rows(grads, too_wide)[("grad", name)]
+    assert not refused.ok and "does not determine" in refused.note
+
+
+def test_one_ulp_moves_move_float32_leaves_by_one_ulp_only():
+    params = {"a": {"w": np.linspace(-2, 3, 1001, dtype=np.float32)}, "n": np.arange(4)}
+    moved = train_parity.one_ulp_moves(params, 1)
+    w, m = params["a"]["w"], moved["a"]["w"]
+    up, down = m == np.nextafter(w, np.float32(np.inf)), m == np.nextafter(w, np.float32(-np.inf))
+    assert m.dtype == np.float32 and np.all(up ^ down) and 0.4 < up.mean() < 0.6
+    assert np.array_equal(moved["n"], params["n"])
+    assert np.array_equal(train_parity.one_ulp_moves(params, 1)["a"]["w"], m)   # a seed, not hidden state
