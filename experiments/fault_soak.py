@@ -150,7 +150,8 @@ def train_command(workdir: str, root: str, steps: int) -> list[str]:
                   "--config.checkpoint_every_steps=2", "--config.log_every_steps=1")
 
 
-def soak_train(out: str, cache: str, kills: int, rng: random.Random, steps: int, short: bool = False) -> dict:
+def soak_train(out: str, cache: str, kills: int, rng: random.Random, steps: int, short: bool = False,
+               signals: tuple[str, ...] = ("SIGKILL", "SIGTERM")) -> dict:
     root = make_dataset(out, cache)
     cold, ref = os.path.join(out, "train_cold"), os.path.join(out, "train_reference")
     # The first run compiles, the second loads the programs from the cache: kills are timed
@@ -167,7 +168,7 @@ def soak_train(out: str, cache: str, kills: int, rng: random.Random, steps: int,
     ref_losses = read_losses(ref)
     report = {"steps": steps, "reference_seconds": round(length, 1), "series": [],
               "cold_equals_warm": not same_state(final_state(cold)[1], ref_state) and read_losses(cold) == ref_losses}
-    for signame in ("SIGKILL", "SIGTERM"):
+    for signame in signals:
         series = {"signal": signame, "kills": [], "runs": []}
         while len(series["kills"]) < kills:  # a run that ends before its next kill: a fresh one
             wd = os.path.join(out, f"train_{signame.lower()}_{len(series['runs'])}")
@@ -477,7 +478,12 @@ def main(argv=None) -> int:
     p.add_argument("--short", action="store_true", help="CI's version: 1 kill each (per signal), short runs")
     p.add_argument("--out", default=None, help="folder for runs and fault_soak.json (default: a temporary one)")
     p.add_argument("--cache", default=None, help="XLA compilation cache (default: OUT/xla)")
+    p.add_argument("--signals", default="SIGKILL,SIGTERM",
+                   help="train: the signals, one series of kills each (comma-separated)")
     a = p.parse_args(argv)
+    signals = tuple(x.strip() for x in a.signals.split(",") if x.strip())
+    if not signals or any(x not in ("SIGKILL", "SIGTERM") for x in signals):
+        p.error(f"--signals: {a.signals!r}: use SIGKILL and/or SIGTERM, comma-separated")
     out = a.out or tempfile.mkdtemp(prefix="fault_soak_")
     os.makedirs(out, exist_ok=True)
     cache = a.cache or os.path.join(out, "xla")
@@ -487,7 +493,7 @@ def main(argv=None) -> int:
     results: dict = {"seed": a.seed, "short": a.short}
     t0 = time.perf_counter()
     if a.what in ("train", "all"):
-        results["train"] = soak_train(out, cache, kills, rng, steps, short=a.short)
+        results["train"] = soak_train(out, cache, kills, rng, steps, short=a.short, signals=signals)
     if a.what in ("sweep", "all"):
         results["sweep"] = soak_sweep(out, cache, kills, rng, steps, cells=SHORT_CELLS if a.short else CELLS,
                                       short=a.short)

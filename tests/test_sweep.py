@@ -1,5 +1,7 @@
-"""`tofjax sweep`: a 2 rows x 2 seeds x 2 steps sweep on the real model, run twice (the rerun
-skips every cell and compiles nothing); the results files; the paper's numbers it reads."""
+"""`tofjax sweep`: a 1 row x 2 seeds x 2 steps sweep on the real model, run twice (the rerun
+skips every cell and compiles nothing); the results files; the paper's numbers it reads. The
+tables over several rows (differences to the reference row, the paper's claims) are checked on
+the committed study's cells below, which cost no training."""
 
 import json
 import os
@@ -19,7 +21,7 @@ def _sweep(workdir, data, cache, *extra):
     env = {**os.environ, "PYTHONPATH": REPO, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
     args = [sys.executable, "-m", "tofjax", "sweep", "--config", SWEEP_CONFIG, "--workdir", str(workdir),
-            "--config.rows=A,B", "--config.seeds=0,1", "--config.protocols=tof_visual", "--config.slam_rows=",
+            "--config.rows=A", "--config.seeds=0,1", "--config.protocols=tof_visual", "--config.slam_rows=",
             f"--config.train.data.root={data}", "--config.train.data.num_points=32",
             "--config.train.batch_size=2", "--config.train.eval_batch_size=2",
             "--config.train.num_train_steps=2", "--config.train.steps_per_epoch=2", *extra]
@@ -46,20 +48,17 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
     first = _sweep(workdir, tiny_dataset, cache)
     assert first.returncode == 0, first.stderr[-3000:]
     lines = [line for line in first.stdout.splitlines() if line.startswith("tofjax sweep: [")]
-    assert [line.split(":")[1].strip() for line in lines] == [
-        "[1/4] row A seed 0", "[2/4] row A seed 1", "[3/4] row B seed 0", "[4/4] row B seed 1"]
+    assert [line.split(":")[1].strip() for line in lines] == ["[1/2] row A seed 0", "[2/2] row A seed 1"]
     assert all("elapsed" in line and "ETA" in line and "trained" in line for line in lines)
     assert "compiling the train step" in first.stderr
     entries = _cache_entries(cache)
     assert entries  # the first run filled the persistent cache
     with open(workdir / "results.json") as f:
         results = json.load(f)
-    assert [r["row"] for r in results["rows"]] == ["A", "B"]
-    a, b = results["rows"]
+    assert [r["row"] for r in results["rows"]] == ["A"]
+    (a,) = results["rows"]
     assert a["protocols"]["tof_visual"]["rmse"]["n"] == 2 and a["protocols"]["tof_visual"]["rmse"]["std"] >= 0
-    assert b["diff_to_reference"]["tof_visual"]["rmse"]["mean"] == pytest.approx(
-        b["protocols"]["tof_visual"]["rmse"]["mean"] - a["protocols"]["tof_visual"]["rmse"]["mean"])
-    assert a["parameters"] < b["parameters"] and a["paper"]["rmse_mm"] == 957.15 and b["paper"]["rel"] == 0.0526
+    assert a["parameters"] > 0 and a["paper"]["rmse_mm"] == 957.15
     assert set(results["baselines"]["tof_visual"]) == {"nearest", "idw"}
     for seed in (0, 1):  # each cell is an ordinary run folder, trained to the end
         cell = workdir / "A" / f"seed_{seed}"
@@ -70,16 +69,15 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
         assert record["validation_split"] == "val" and record["validation"]["tof_visual"]["model"]["rmse"] > 0
     assert results["provenance"]["xla_flags"]  # the CLI's XLA:CPU defaults are in force
     md = (workdir / "results.md").read_text()
-    assert "| A |" in md and "| B |" in md and "nearest fill" in md and "957.15" in md
-    assert "SPN helps in the base model (B better than A)" in md
+    assert "| A |" in md and "nearest fill" in md and "957.15" in md
     assert "## Validation split, protocol `tof_visual`" in md and a["validation"]["tof_visual"]["rmse"]["n"] == 2
     assert (workdir / "results.png").stat().st_size > 0
-    assert (workdir / "results.csv").read_text().count("\n") == 3  # header + 2 rows x 1 protocol
+    assert (workdir / "results.csv").read_text().count("\n") == 2  # header + 1 row x 1 protocol
 
     second = _sweep(workdir, tiny_dataset, cache)
     assert second.returncode == 0, second.stderr[-3000:]
     lines = [line for line in second.stdout.splitlines() if line.startswith("tofjax sweep: [")]
-    assert len(lines) == 4 and all("finished before, skipped" in line for line in lines)
+    assert len(lines) == 2 and all("finished before, skipped" in line for line in lines)
     assert "compiling" not in second.stderr + second.stdout
     assert _cache_entries(cache) == entries  # nothing new was compiled (nor loaded and re-stored)
     with open(workdir / "results.json") as f:
@@ -88,9 +86,8 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
 
     # Two local workers (submitit) share a fresh workdir: every cell runs exactly once, in one of
     # them, and the tables are the one-process run's.
-    # (Row A only: two cells are enough for two workers, and each cell is a training run.)
     shared = tmp_path / "two_workers"
-    two = _sweep(shared, tiny_dataset, cache, "--config.rows=A", "--config.launcher=local", "--config.workers=2")
+    two = _sweep(shared, tiny_dataset, cache, "--config.launcher=local", "--config.workers=2")
     assert two.returncode == 0, two.stderr[-3000:]
     assert "2 local worker(s) started" in two.stdout
     for seed in (0, 1):
@@ -101,23 +98,12 @@ def test_sweep_runs_every_cell_then_a_rerun_skips_all_and_compiles_nothing(tiny_
     assert sum(line.count(": trained ") for line in logs.splitlines()) == 2  # each cell trained once
     with open(shared / "results.json") as f:
         shared_results = json.load(f)
-    assert [r["protocols"] for r in shared_results["rows"]] == [r["protocols"] for r in results["rows"] if r["row"] == "A"]
+    assert [r["protocols"] for r in shared_results["rows"]] == [r["protocols"] for r in results["rows"]]
 
-    # One local worker of two processes (jax.distributed, gloo on 127.0.0.1) trains and scores each
-    # cell together, the batch split over both: the cell says so, and scores as one process did.
-    group = tmp_path / "two_processes"
-    pair = _sweep(group, tiny_dataset, cache, "--config.rows=A", "--config.seeds=0", "--config.launcher=local",
-                  "--config.processes_per_worker=2")
-    assert pair.returncode == 0, pair.stderr[-3000:]
-    assert "1 local worker(s) of 2 processes each started" in pair.stdout
-    cell = json.loads((group / "A" / "seed_0" / "cell.json").read_text())
-    assert [run["process_count"] for run in cell["provenance"]["train"]] == [2]
-    assert cell["provenance"]["evaluate"]["process_count"] == 2 and len(cell["provenance"]["evaluate"]["hosts"]) == 2
-    alone = json.loads((workdir / "A" / "seed_0" / "cell.json").read_text())
-    for split in ("results", "validation"):
-        for metric, value in alone[split]["tof_visual"]["model"].items():
-            assert cell[split]["tof_visual"]["model"][metric] == pytest.approx(value, rel=1e-5), (split, metric)
-    assert (group / "results.md").exists() and not (group / "A" / "seed_0" / "cell.lock").exists()
+    # A worker of two processes (config.processes_per_worker) is not run here: its 2 compiles
+    # cost ~140 s. tests/test_multiprocess.py trains and validates over 2 processes against 1,
+    # tests/test_preemption.py loses one of 2, and `experiments/fault_soak.py pair` kills one
+    # process of such a sweep worker and checks the cell's scores bit for bit.
 
     # A worker SIGKILLed mid-cell (a real kill: its heartbeat thread dies with it) leaves a
     # checkpoint and a lock nobody touches any more. Within stale_lock_seconds the lock counts as
