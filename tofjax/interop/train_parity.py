@@ -51,8 +51,8 @@ GROUPS = (("branch3d", "encoder.branch3d_stage0."), ("encoder", "encoder."),
 GRAD_FLOOR, BN_FLOOR, ADAMW_ATOL, ANALYTIC_ZERO_ATOL, LOSS_RTOL = 1e-4, 1e-5, 1e-6, 1e-6, 1e-6
 # tofjax's own float32 spread (module docstring): the seeds of the one-ulp weight moves, and the spread
 # (of the tensor's largest float64 value) above which "4 x spread" would hide a bug. Measured on
-# the shared fixture: 1.4e-2 at most (encoder.rgbd_fusion2.1.ca.fc.0.weight), median 0.7x the
-# reference's own error.
+# the shared fixture (a Zen 5): 1.6e-2 at most (decoder.dec5.0.0.weight, where the reference's own
+# error is as large), median 0.74x the reference's own error.
 OWN_SPREAD_SEEDS, OWN_SPREAD_FACTOR, OWN_SPREAD_CEILING = (1, 2), 4.0, 5e-2
 
 
