@@ -31,6 +31,7 @@ import re
 import subprocess
 import sys
 import time
+from importlib import metadata
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
@@ -380,8 +381,6 @@ def main(argv=None) -> int:
     # machine: records are kept per machine, and a step is done when this machine's records are in.
     from tofjax import cpu_flags
     from tofjax.studies import variance
-
-    from importlib import metadata
 
     machine = variance.machine_slug(cpu_model(), cpu_flags.host_report())
     print(f"machine: {machine}", flush=True)

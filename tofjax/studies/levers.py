@@ -228,7 +228,7 @@ def seeds_against_steps(by_length: dict[int, Sequence[dict]], scenes: Sequence[s
                         "row_scores": {r: float(np.mean([score(x, weights, metric) for x in cells]))
                                        for r, cells in ((reference, ref), (row, other))}})
     # The cost at the shortest length's time per step (see break_even below), both rows' cells.
-    per_step = designs[0]["train_seconds"] / designs[0]["steps"] if designs[0]["train_seconds"] else None
+    per_step = designs[0]["train_seconds"] / designs[0]["steps"] if designs and designs[0]["train_seconds"] else None
     for d in designs:
         n = d["seeds_for_effect"]
         d["cpu_hours_for_effect"] = None if n is None or per_step is None else 2 * n * d["steps"] * per_step / 3600
